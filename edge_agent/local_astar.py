@@ -1,0 +1,81 @@
+"""``local-astar``: the paper's purely local A* controller (no communication).
+
+Each robot follows a shortest path to its goal using only what it has on board: the static
+map (hence exact BFS distance fields, which are the A* path and heuristic at once), its own
+position and goal, its FOV and its own recent history. Among the moves that make progress it
+prefers one whose cell is not occupied by an agent it sees. A robot that tried to move and has
+not moved for ``STUCK_STEPS`` steps (a head-on deadlock that arbitration keeps cancelling)
+sidesteps to a random free cell in view with probability ``ESCAPE_P``, the classic local
+deadlock breaker. Randomness comes from uniforms keyed by (seed, step, agent id),
+so the result does not depend on how agents are split over edge processes.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from services.mapf.grid import Grid
+from services.mapf.heuristics import UNREACHABLE, DistanceCache
+from services.mapf.controller import Observation
+from services.mapf.rng import keyed_uniforms
+
+# Penalty (in path steps) for a progress move into a cell where the FOV shows an agent: enough to
+# prefer an equally short free move, too little to prefer waiting or a detour.
+OCCUPIED_PENALTY = 0.25
+# Waiting is ranked between progress (d-1) and retreat (d+1).
+STAY_COST = 0.5
+STUCK_STEPS = 2
+ESCAPE_P = 0.5
+
+
+class LocalAStar:
+    name = "local-astar"
+    sample = False
+    hidden = None
+
+    def reset(self, grid: Grid, agent_ids: np.ndarray, cache: DistanceCache, seed: int) -> None:
+        self.grid = grid
+        self.cache = cache
+        self.agent_ids = np.asarray(agent_ids, dtype=np.int64)
+        n = len(self.agent_ids)
+        self._goals = np.full(n, -1, np.int64)
+        self._dist = np.empty((n, grid.size), np.int32)
+        self._seed = int(seed)
+        self._last_pos = np.full(n, -1, np.int64)
+        self._last_move = np.zeros(n, bool)
+        self._stuck = np.zeros(n, np.int64)
+
+    def _refresh(self, goals: np.ndarray) -> None:
+        for k in np.flatnonzero(goals != self._goals):
+            self._dist[k] = self.cache.field(goals[k])
+        self._goals = goals.copy()
+
+    def act(self, obs: Observation) -> np.ndarray:
+        self._refresh(obs.goals)
+        nbr = self.grid.neighbors[obs.positions]  # (n, 5)
+        rows = np.arange(obs.n)[:, None]
+        d = self._dist[rows, np.maximum(nbr, 0)].astype(np.float32)
+        d[nbr < 0] = np.float32(UNREACHABLE)
+        d[:, 0] += STAY_COST
+        f = obs.fov.shape[-1] // 2
+        occupied = obs.fov[:, 1, [f, f - 1, f + 1, f, f], [f, f, f, f - 1, f + 1]] > 0  # centre, up, down, left, right
+        occupied[:, 0] = False
+        d += OCCUPIED_PENALTY * occupied
+        # Deadlock escape from the robot's own history.
+        same = (obs.positions == self._last_pos) & self._last_move
+        self._stuck = np.where(same, self._stuck + 1, 0)
+        u = keyed_uniforms(self._seed, 5, obs.t, obs.agent_ids, 5)
+        escape = (self._stuck >= STUCK_STEPS) & (u[:, 0] < ESCAPE_P)
+        if escape.any():
+            free = (nbr[escape] >= 0) & ~occupied[escape]
+            free[:, 0] = False
+            pick = np.where(free, u[escape], -1.0)
+            pick[:, 0] = -1.0
+            choice = np.argmax(pick, axis=1)
+            has = free.any(axis=1)
+            rows_e = np.flatnonzero(escape)[has]
+            d[rows_e, choice[has]] = -1e6  # chosen sidestep wins the argmax of -d
+        logits = -d
+        best = np.argmax(np.where(obs.mask, logits, -np.inf), axis=1)
+        self._last_pos = obs.positions.copy()
+        self._last_move = best != 0
+        return logits

@@ -1,0 +1,53 @@
+"""The ``cdc`` command line. Each command group lives in its own module exposing
+``register(subparsers)``; errors a user can cause raise :class:`UsageError` (or a
+``ValueError`` subclass such as ``MapError``) and end as one line on stderr with exit 2."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Command-group modules, each with register(subparsers). Add new groups here.
+GROUPS = [
+    "services.cli.run",
+    "services.cli.bench",
+    "services.cli.radio",
+]
+
+
+class UsageError(ValueError):
+    """A bad flag value or input file; printed as one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cdc", description="CDC-MAPF: network-timed lifelong MAPF emulator")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for mod in GROUPS:
+        try:
+            m = importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if e.name == mod:
+                continue  # a group not written yet
+            raise
+        m.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except KeyboardInterrupt:
+        print("cdc: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError) as e:  # MapError, UsageError, ConfigError and file errors are ValueError/OSError
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        print(f"cdc: error: {msg}", file=sys.stderr)
+        return 2
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Lifelong MAPF core: maps, environment, kernel, arbitration, heuristics, planners."""

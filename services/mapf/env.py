@@ -1,0 +1,239 @@
+"""The lifelong MAPF environment: ``reset`` / ``step`` over all agents at once.
+
+Ground truth lives here (the world service wraps this class; batch mode calls it directly).
+
+Decisions recorded here (DESIGN.md leaves them to us):
+
+- **Starts** without a scenario: distinct free cells drawn uniformly (seeded) among cells whose
+  connected component has at least two cells, so every agent can be given a goal.
+- **Goals** without a scenario: uniform over the agent's connected component minus its own
+  cell (one draw per reassignment, seeded). Goals need not be distinct across agents: in a
+  lifelong warehouse two orders may be picked at one shelf.
+- **Scenario task list** (a MovingAI ``.scen``): agent i starts at entry i's start with entry
+  i's goal; later tasks come from one shared queue, entries N, N+1, ... in order of completion
+  (agents completing in the same step are served in id order), wrapping around at the end. An
+  entry whose goal is the agent's own cell or outside its component is skipped.
+- **Randomness**: three seeded streams, drawn in fixed amounts per step whatever happens
+  (kernel: 3 uniforms per agent; goals: one uniform per reassignment), so the same seed gives
+  the same trajectory in batch and in service mode.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .grid import Grid, MapError
+from .heuristics import DistanceCache
+from .kernel import EVENT_NAMES, WAIT_NAMES, kernel_step
+from .movingai import ScenEntry
+from .controller import Observation
+from .observe import observe_kernel
+
+
+class ConfigError(ValueError):
+    """An invalid environment setting; the message names the field."""
+
+
+@dataclass
+class EnvConfig:
+    agents: int = 64
+    steps: int = 128  # horizon H
+    seed: int = 0
+    fov: int = 7
+    eps: tuple[float, float, float] = (0.05, 0.05, 0.0)  # (stay, side, back)
+
+    def validate(self, grid: Grid | None = None) -> "EnvConfig":
+        if not isinstance(self.agents, (int, np.integer)) or self.agents <= 0:
+            raise ConfigError(f"agents: must be a positive integer, got {self.agents}")
+        if not isinstance(self.steps, (int, np.integer)) or self.steps < 0:
+            raise ConfigError(f"steps: must be a non-negative integer, got {self.steps}")
+        if self.fov < 1 or self.fov % 2 == 0:
+            raise ConfigError(f"fov: must be a positive odd integer, got {self.fov}")
+        if len(self.eps) != 3:
+            raise ConfigError("eps: needs three values (stay, side, back)")
+        for name, v in zip(("eps_stay", "eps_side", "eps_back"), self.eps):
+            if not (0.0 <= float(v) <= 1.0) or v != v:
+                raise ConfigError(f"{name}: must be in [0, 1], got {v}")
+        if sum(self.eps) > 1.0 + 1e-12:
+            raise ConfigError(f"eps: stay + side + back must be <= 1, got {sum(self.eps):g}")
+        if grid is not None:
+            usable = int(grid.component_size[grid.component_size >= 2].sum())
+            if self.agents > usable:
+                raise ConfigError(f"agents: {self.agents} agents do not fit on map {grid.name} "
+                                  f"({usable} usable free cells)")
+        return self
+
+
+@dataclass
+class StepInfo:
+    """What one step did, per agent (all arrays (N,))."""
+
+    t: int  # the step just executed (0-based)
+    actions: np.ndarray  # intents
+    moved: np.ndarray  # bool
+    events: np.ndarray  # uint8 bit mask (kernel.EV_*)
+    wait: np.ndarray  # uint8 wait cause (kernel.WAIT_*)
+    completed: np.ndarray  # bool: reached its goal this step (and got a new one)
+    new_goals: np.ndarray  # int64 goals after reassignment
+
+
+@dataclass
+class Episode:
+    """Running totals (a metrics wrapper composes these from StepInfo)."""
+
+    completed: int = 0
+    event_counts: dict = field(default_factory=lambda: {k: 0 for k in EVENT_NAMES})
+    wait_counts: dict = field(default_factory=lambda: {k: 0 for k in WAIT_NAMES[1:]})
+
+
+class LifelongEnv:
+    def __init__(self, grid: Grid, config: EnvConfig, scen: list[ScenEntry] | None = None,
+                 cache: DistanceCache | None = None):
+        self.grid = grid
+        self.config = config.validate(grid)
+        self.scen = scen
+        self.cache = cache or DistanceCache(grid)
+        self.n = int(config.agents)
+        self._nbr = grid.neighbors
+        self._obstacles = grid.obstacles
+        # Cells of each component, for O(1) uniform goal draws.
+        comp = grid.component
+        free = np.flatnonzero(comp >= 0)
+        order = free[np.argsort(comp[free], kind="stable")]
+        self._comp_cells = order
+        self._comp_start = np.concatenate([[0], np.cumsum(grid.component_size)])
+        self._rank = np.full(grid.size, -1, np.int64)  # position of a cell inside its component's list
+        self._rank[order] = np.arange(len(order)) - self._comp_start[comp[order]]
+        if scen is not None and len(scen) < self.n:
+            raise ConfigError(f"agents: scenario has {len(scen)} entries, fewer than {self.n} agents")
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> Observation:
+        seed = int(self.config.seed)
+        self._rng_kernel = np.random.default_rng([seed, 1])
+        self._rng_goals = np.random.default_rng([seed, 2])
+        self.t = 0
+        self.episode = Episode()
+        n, g = self.n, self.grid
+        if self.scen is None:
+            ok = np.flatnonzero((g.component >= 0) & (g.component_size[np.maximum(g.component, 0)] >= 2))
+            starts = np.random.default_rng([seed, 3]).choice(ok, size=n, replace=False)
+            self.pos = starts.astype(np.int64)
+            self.goals = np.empty(n, np.int64)
+            self._assign_random_goals(np.arange(n))
+            self._next_task = 0
+        else:
+            self.pos = np.array([g.cell(*e.start) for e in self.scen[:n]], np.int64)
+            if len(np.unique(self.pos)) != n:
+                raise ConfigError("scen: two agents share a start cell among the first entries")
+            self.goals = np.array([g.cell(*e.goal) for e in self.scen[:n]], np.int64)
+            same = self.goals == self.pos
+            bad = g.component[self.goals] != g.component[self.pos]
+            if bad.any():
+                raise MapError(f"scen: entry {int(np.flatnonzero(bad)[0])}: goal unreachable from its start")
+            self._next_task = n
+            if same.any():
+                self._assign_scen_goals(np.flatnonzero(same))
+        self.occ = np.full(g.size, -1, np.int64)
+        self.occ[self.pos] = np.arange(n)
+        self._scratch = np.full(g.size, -1, np.int64)
+        self.goal_dist = np.empty((n, g.size), np.int32)
+        self._refresh_fields(np.arange(n))
+        self._new_pos = np.empty(n, np.int64)
+        self._events = np.empty(n, np.uint8)
+        self._wait = np.empty(n, np.uint8)
+        f = self.config.fov
+        self._fov = np.empty((n, 3, f, f), np.float32)
+        self._mask = np.empty((n, 5), np.bool_)
+        self._peer_count = np.empty(n, np.int64)
+        self._peer_buf = np.empty((n, f * f), np.int64)
+        return self.observe()
+
+    def _refresh_fields(self, agents: np.ndarray) -> None:
+        for i in agents:
+            self.goal_dist[i] = self.cache.field(self.goals[i])
+
+    def _assign_random_goals(self, agents: np.ndarray) -> None:
+        u = self._rng_goals.random(len(agents))
+        cur = self.pos[agents]
+        comp = self.grid.component[cur]
+        size = self.grid.component_size[comp]
+        idx = np.minimum((u * (size - 1)).astype(np.int64), size - 2)
+        idx += idx >= self._rank[cur]  # skip the agent's own cell
+        self.goals[agents] = self._comp_cells[self._comp_start[comp] + idx]
+
+    def _assign_scen_goals(self, agents: np.ndarray) -> None:
+        g, m = self.grid, len(self.scen)
+        for i in agents:  # one agent per completion: rare, not per step
+            for _ in range(m):
+                e = self.scen[self._next_task % m]
+                self._next_task += 1
+                c = g.cell(*e.goal)
+                if c != self.pos[i] and g.component[c] == g.component[self.pos[i]]:
+                    self.goals[i] = c
+                    break
+            else:
+                raise MapError(f"scen: no task in the scenario is reachable for agent {i}")
+
+    # ------------------------------------------------------------------ dynamics
+    def step(self, actions: np.ndarray) -> StepInfo:
+        actions = np.asarray(actions, dtype=np.int64)
+        if actions.shape != (self.n,):
+            raise ValueError(f"actions: expected shape ({self.n},), got {actions.shape}")
+        if actions.min(initial=0) < 0 or actions.max(initial=0) > 4:
+            raise ValueError("actions: each action must be in 0..4 (stay, up, down, left, right)")
+        u = self._rng_kernel.random((3, self.n))
+        eps = self.config.eps
+        old = self.pos
+        kernel_step(old, actions, self.goals, u[0], u[1], u[2], self._nbr, float(eps[0]), float(eps[1]),
+                    float(eps[2]), self.occ, self._scratch, self._new_pos, self._events, self._wait)
+        moved = self._new_pos != old
+        self.pos = self._new_pos.copy()
+        completed = self.pos == self.goals
+        done = np.flatnonzero(completed)
+        if len(done):
+            if self.scen is None:
+                self._assign_random_goals(done)
+            else:
+                self._assign_scen_goals(done)
+            self._refresh_fields(done)
+        info = StepInfo(self.t, actions, moved, self._events.copy(), self._wait.copy(), completed, self.goals.copy())
+        self._account(info)
+        self.t += 1
+        return info
+
+    def _account(self, info: StepInfo) -> None:
+        ep = self.episode
+        ep.completed += int(info.completed.sum())
+        ev = info.events
+        for b, name in enumerate(EVENT_NAMES):
+            ep.event_counts[name] += int(np.count_nonzero(ev & (1 << b)))
+        wc = np.bincount(info.wait, minlength=len(WAIT_NAMES))
+        for k, name in enumerate(WAIT_NAMES[1:], start=1):
+            ep.wait_counts[name] += int(wc[k])
+
+    @property
+    def done(self) -> bool:
+        return self.t >= self.config.steps
+
+    def observe(self, agents: np.ndarray | None = None) -> Observation:
+        observe_kernel(self.pos, self.goals, self.goal_dist, self._obstacles, self.occ, self.config.fov,
+                       self._nbr, self._fov, self._mask, self._peer_count, self._peer_buf)
+        g = self.grid
+        rc = np.stack([self.pos // g.width, self.pos % g.width], axis=1)
+        grc = np.stack([self.goals // g.width, self.goals % g.width], axis=1)
+        goal_vec = ((grc - rc) / max(g.height, g.width)).astype(np.float32)
+        coords = (rc / np.array([max(g.height - 1, 1), max(g.width - 1, 1)])).astype(np.float32)
+        ptr = np.zeros(self.n + 1, np.int64)
+        np.cumsum(self._peer_count, out=ptr[1:])
+        sel = np.arange(self._peer_buf.shape[1])[None, :] < self._peer_count[:, None]
+        peers = self._peer_buf[sel]
+        obs = Observation(self.t, np.arange(self.n, dtype=np.int64), self.pos.copy(), self.goals.copy(),
+                          self._fov.copy(), goal_vec, coords, self._mask.copy(), ptr, peers)
+        return obs if agents is None else obs.subset(agents)
+
+    @property
+    def throughput(self) -> float:
+        return self.episode.completed / max(self.t, 1)

@@ -1,0 +1,114 @@
+"""Batch mode: one episode in one process, logical time, every component called directly.
+
+The step is the one DESIGN.md draws, without the bus:
+
+    obs(t) -> edge controller (local logits) -> [MAC: UL grants -> UL FBL -> cloud belief ->
+    cloud plan -> DL grants -> DL FBL] -> final logits -> masked selection -> env.step
+
+Service mode runs the same components in separate processes; with ``--lockstep`` it must
+reproduce this function's results exactly for the same config.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from services.mapf.controller import select_actions
+from services.mapf.env import EnvConfig, LifelongEnv, StepInfo
+from services.mapf.grid import Grid
+from services.mapf.maps import resolve_map
+from services.mapf.movingai import read_scen
+from services.runner.config import RunConfig
+from services.runner.controllers import CONTROLLERS
+from services.runner.summary import Metrics
+
+
+@dataclass
+class StepRecord:
+    """Everything one step produced, for recorders, live views and metrics."""
+
+    t: int
+    info: StepInfo
+    positions: np.ndarray  # after the step
+    goals: np.ndarray
+    completed_total: int
+    link: "object | None" = None  # services.runner.link.LinkStep when a channel is modelled
+    timings: dict = field(default_factory=dict)
+
+
+def build_world(cfg: RunConfig) -> tuple[Grid, LifelongEnv]:
+    grid = resolve_map(cfg.map, cfg.maps_dir)
+    scen = read_scen(cfg.scen, grid) if cfg.scen else None
+    env = LifelongEnv(grid, EnvConfig(agents=cfg.agents, steps=cfg.steps, seed=cfg.seed, fov=cfg.fov, eps=cfg.eps),
+                      scen)
+    return grid, env
+
+
+class BatchRun:
+    """A batch episode that can be stepped (the control plane streams it) or run to the end."""
+
+    def __init__(self, cfg: RunConfig):
+        self.cfg = cfg.validate()
+        self.grid, self.env = build_world(cfg)
+        spec = CONTROLLERS[cfg.controller]
+        self.edge = spec.make_edge()
+        self.edge.reset(self.grid, np.arange(cfg.agents), self.env.cache, cfg.seed)
+        self.link = None
+        if spec.cloud is not None:
+            from services.runner.link import CloudLink
+
+            self.link = CloudLink(cfg, self.grid, self.env.cache)
+        self.metrics = Metrics(cfg, self.grid)
+        self._rng_select = np.random.default_rng([cfg.seed, 4])
+        self.recorder = None
+        if cfg.record:
+            from services.runner.recording import RunRecorder
+
+            self.recorder = RunRecorder(cfg.record, cfg, self.grid)
+            self.recorder.initial(self.env)
+        self._t0 = time.perf_counter()
+
+    @property
+    def done(self) -> bool:
+        return self.env.done
+
+    def step(self) -> StepRecord:
+        env = self.env
+        t0 = time.perf_counter()
+        obs = env.observe()
+        logits = self.edge.act(obs)
+        link_step = None
+        if self.link is not None:
+            link_step = self.link.step(obs, logits)
+            logits = link_step.final_logits
+        u = self._rng_select.random(env.n)
+        actions = select_actions(logits, obs.mask, self.edge.sample, u)
+        info = env.step(actions)
+        rec = StepRecord(info.t, info, env.pos.copy(), env.goals.copy(), env.episode.completed, link_step,
+                         {"step": time.perf_counter() - t0})
+        self.metrics.add(rec)
+        if self.recorder is not None:
+            self.recorder.step(rec)
+        return rec
+
+    def run(self, on_step: Callable[[StepRecord], None] | None = None) -> dict:
+        try:
+            while not self.done:
+                rec = self.step()
+                if on_step is not None:
+                    on_step(rec)
+        finally:
+            if self.recorder is not None:
+                self.recorder.close()
+        return self.summary()
+
+    def summary(self) -> dict:
+        return self.metrics.summary(self.env, wall_s=time.perf_counter() - self._t0,
+                                    extra=self.link.summary() if self.link is not None else None)
+
+
+def run_batch(cfg: RunConfig, on_step: Callable[[StepRecord], None] | None = None) -> dict:
+    return BatchRun(cfg).run(on_step)

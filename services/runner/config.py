@@ -1,0 +1,83 @@
+"""One experiment's configuration: the same field names as the ``cdc run`` flags and the REST API.
+
+A config is resolved (defaults filled in) and validated once; the resolved form is what a run
+records and what its seed reproduces.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from services.mapf.env import ConfigError
+
+MODES = ("batch", "service")
+CHANNELS = ("fbl", "ideal")
+DEFAULT_MAP = "gen:random:32x32:0.2:seed=1"
+
+
+@dataclass
+class RunConfig:
+    map: str = DEFAULT_MAP
+    agents: int = 64
+    steps: int = 128
+    seed: int = 0
+    controller: str = "local-astar"
+    mode: str = "batch"
+    scen: str | None = None
+    maps_dir: str | None = None
+    fov: int = 7
+    eps_stay: float = 0.05
+    eps_side: float = 0.05
+    eps_back: float = 0.0
+    # Channel / MAC (used by controllers that talk to the cloud).
+    scheduler: str = "topk-snr"
+    rch: float = 1.0
+    channel: str = "fbl"
+    radio: dict[str, Any] = field(default_factory=dict)  # RadioConfig overrides by field name
+    # Cloud controller knobs.
+    tau_ms: float = 20.0  # ODrM* wall-clock budget per step
+    # Service mode.
+    tpkt: float = 0.1
+    lockstep: bool = False
+    edge_processes: int = 1
+    # Output.
+    record: str | None = None
+
+    @property
+    def eps(self) -> tuple[float, float, float]:
+        return (float(self.eps_stay), float(self.eps_side), float(self.eps_back))
+
+    def validate(self) -> "RunConfig":
+        from services.runner.controllers import CONTROLLERS
+
+        if self.mode not in MODES:
+            raise ConfigError(f"mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.controller not in CONTROLLERS:
+            raise ConfigError(f"controller: unknown {self.controller!r} (known: {', '.join(sorted(CONTROLLERS))})")
+        if self.channel not in CHANNELS:
+            raise ConfigError(f"channel: must be one of {', '.join(CHANNELS)}, got {self.channel!r}")
+        if not (0.0 <= float(self.rch) <= 1.0) or self.rch != self.rch:
+            raise ConfigError(f"rch: must be in [0, 1], got {self.rch}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"seed: must be a non-negative integer, got {self.seed}")
+        if self.tpkt <= 0 or self.tpkt != self.tpkt:
+            raise ConfigError(f"tpkt: must be a positive number of seconds, got {self.tpkt}")
+        if self.tau_ms <= 0:
+            raise ConfigError(f"tau_ms: must be positive, got {self.tau_ms}")
+        if self.edge_processes < 1:
+            raise ConfigError(f"edge_processes: must be >= 1, got {self.edge_processes}")
+        if self.edge_processes > self.agents:
+            raise ConfigError(f"edge_processes: {self.edge_processes} processes for {self.agents} agents")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ConfigError(f"{unknown[0]}: unknown config field")
+        return cls(**d)

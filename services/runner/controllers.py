@@ -1,0 +1,55 @@
+"""Controller registry: a name -> the edge controller and (optionally) the cloud controller.
+
+The top floor composes here; ``edge_agent`` and ``cloud_server`` never import each other.
+Cloud controllers are imported lazily so a registry entry whose module is absent is simply
+not offered.
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    name: str
+    edge: str  # "module:Class"
+    cloud: str | None = None  # "module:Class" or None for controllers without communication
+    summary: str = ""
+
+    def make_edge(self):
+        return _load(self.edge)()
+
+    def make_cloud(self, **kwargs):
+        return None if self.cloud is None else _load(self.cloud)(**kwargs)
+
+
+def _load(ref: str):
+    mod, cls = ref.split(":")
+    return getattr(importlib.import_module(mod), cls)
+
+
+_ALL = [
+    ControllerSpec("local-astar", "edge_agent.local_astar:LocalAStar", None,
+                   "follow a shortest path (BFS/A*); no communication"),
+    ControllerSpec("reserve-astar", "edge_agent.local_astar:LocalAStar", "cloud_server.reservation:ReservationPlanner",
+                   "cloud: shortest paths with a one-step reservation table for connected agents"),
+    ControllerSpec("odrm-astar", "edge_agent.local_astar:LocalAStar", "cloud_server.odrm_astar:OdrmAStar",
+                   "paper's communication-aware ODrM*+A* baseline (eq. 14)"),
+    ControllerSpec("pibt", "edge_agent.local_astar:LocalAStar", "cloud_server.pibt_controller:PibtController",
+                   "cloud: priority inheritance with backtracking over connected agents"),
+]
+
+
+def _available(spec: ControllerSpec) -> bool:
+    for ref in (spec.edge, spec.cloud):
+        if ref is None:
+            continue
+        try:
+            importlib.import_module(ref.split(":")[0])
+        except ModuleNotFoundError:
+            return False
+    return True
+
+
+CONTROLLERS = {s.name: s for s in _ALL if _available(s)}
