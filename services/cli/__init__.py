@@ -12,6 +12,10 @@ GROUPS = [
     "services.cli.run",
     "services.cli.bench",
     "services.cli.radio",
+    "services.cli.expert",
+    "services.cli.serve",
+    "services.cli.exp",
+    "services.cli.service",
 ]
 
 

@@ -43,6 +43,7 @@ class Observation:
     # (CSR layout: peers[peer_ptr[k]:peer_ptr[k+1]] belong to row k). Builds UL packets.
     peer_ptr: np.ndarray = field(default_factory=lambda: np.zeros(1, np.int64))
     peers: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    peer_pos: np.ndarray | None = None  # flat cells of those peers (as sensed in the FOV)
 
     @property
     def n(self) -> int:
@@ -54,9 +55,11 @@ class Observation:
         counts = ends - starts
         ptr = np.zeros(len(rows) + 1, np.int64)
         np.cumsum(counts, out=ptr[1:])
-        peers = np.concatenate([self.peers[s:e] for s, e in zip(starts, ends)]) if len(rows) else self.peers[:0]
+        idx = np.concatenate([np.arange(s, e) for s, e in zip(starts, ends)]).astype(np.int64) \
+            if len(rows) else np.zeros(0, np.int64)
         return Observation(self.t, self.agent_ids[rows], self.positions[rows], self.goals[rows], self.fov[rows],
-                           self.goal_vec[rows], self.coords[rows], self.mask[rows], ptr, peers.astype(np.int64))
+                           self.goal_vec[rows], self.coords[rows], self.mask[rows], ptr, self.peers[idx],
+                           None if self.peer_pos is None else self.peer_pos[idx])
 
 
 @dataclass

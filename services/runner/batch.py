@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from services.mapf.controller import select_actions
+from services.mapf.rng import keyed_uniforms
 from services.mapf.env import EnvConfig, LifelongEnv, StepInfo
 from services.mapf.grid import Grid
 from services.mapf.maps import resolve_map
@@ -47,6 +48,12 @@ def build_world(cfg: RunConfig) -> tuple[Grid, LifelongEnv]:
     return grid, env
 
 
+def selection_uniforms(seed: int, obs) -> np.ndarray:
+    """Per-agent uniforms for sampling actions, keyed by (seed, step, agent): the same whichever
+    process hosts the agent."""
+    return keyed_uniforms(seed, 4, obs.t, obs.agent_ids, 1)[:, 0]
+
+
 class BatchRun:
     """A batch episode that can be stepped (the control plane streams it) or run to the end."""
 
@@ -62,7 +69,6 @@ class BatchRun:
 
             self.link = CloudLink(cfg, self.grid, self.env.cache)
         self.metrics = Metrics(cfg, self.grid)
-        self._rng_select = np.random.default_rng([cfg.seed, 4])
         self.recorder = None
         if cfg.record:
             from services.runner.recording import RunRecorder
@@ -84,8 +90,7 @@ class BatchRun:
         if self.link is not None:
             link_step = self.link.step(obs, logits)
             logits = link_step.final_logits
-        u = self._rng_select.random(env.n)
-        actions = select_actions(logits, obs.mask, self.edge.sample, u)
+        actions = select_actions(logits, obs.mask, self.edge.sample, selection_uniforms(self.cfg.seed, obs))
         info = env.step(actions)
         rec = StepRecord(info.t, info, env.pos.copy(), env.goals.copy(), env.episode.completed, link_step,
                          {"step": time.perf_counter() - t0})

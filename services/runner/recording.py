@@ -41,3 +41,90 @@ class RunRecorder:
 
     def close(self) -> None:
         self.rec.close()
+
+
+class BusRecorder:
+    """Service-mode recorder: every message in the run's key space to ``/bus/<key suffix>`` (raw
+    wire bytes, log time = receive time), plus the public ``/world/*`` and ``/mac/*`` channels
+    decoded from the world's and the channel's per-step metrics. A zenoh callback only queues;
+    a writer thread writes and flushes, so the bus is never held up by the disk."""
+
+    def __init__(self, path, cfg, node, keys):
+        import queue
+        import threading
+
+        from services.mapf.maps import resolve_map
+
+        self.grid = resolve_map(cfg.map, cfg.maps_dir)
+        self.rec = Recorder(path, {"config": json.dumps(cfg.to_dict()), "run_id": keys.run_id})
+        g = self.grid
+        self.rec.write_json("/world/map", {"height": g.height, "width": g.width,
+                                           "obstacles": np.argwhere(g.obstacles).tolist(), "name": g.name})
+        self._q: "queue.Queue" = queue.Queue()
+        self._prefix = keys.root + "/"
+        self.messages = 0
+
+        def on_sample(sample, q=self._q):
+            import time as _t
+
+            q.put((str(sample.key_expr), sample.payload.to_bytes(), _t.time_ns()))
+
+        self._sub = node.session.declare_subscriber(keys.everything, on_sample)
+        self._thread = threading.Thread(target=self._loop, name="bus-recorder", daemon=True)
+        self._stop = False
+        self._thread.start()
+
+    def _loop(self) -> None:
+        import queue
+
+        from services.bus import schemas
+
+        while True:
+            try:
+                key, data, ns = self._q.get(timeout=0.1)
+            except queue.Empty:
+                if self._stop:
+                    return
+                continue
+            topic = "/bus/" + key[len(self._prefix):] if key.startswith(self._prefix) else "/bus/" + key
+            self.rec.write_raw(topic, data, "msgpack", ns)
+            self.messages += 1
+            if key.endswith("/metrics"):
+                try:
+                    msg = schemas.decode(data, "metrics")
+                except schemas.WireError:
+                    continue
+                self._public(msg, ns)
+            if self._q.empty():
+                self.rec.flush()
+
+    def _public(self, msg: dict, ns: int) -> None:
+        g = self.grid
+        if msg.get("final"):
+            return
+        if msg.get("source") == "world":
+            t = int(msg["t"]) + 1
+            self.rec.write_json("/world/state", {"t": t, "positions": g.rc(np.asarray(msg["pos"])).tolist(),
+                                                 "goals": g.rc(np.asarray(msg["goals"])).tolist(),
+                                                 "completed": int(msg["tnct"])}, ns)
+            ev = np.asarray(msg["events"])
+            flags = {name: np.flatnonzero(ev & (1 << b)).tolist() for b, name in enumerate(EVENT_NAMES)}
+            self.rec.write_json("/world/events", {"t": t, "events": flags,
+                                                  "wait": [WAIT_NAMES[w] for w in np.asarray(msg["wait"]).tolist()],
+                                                  "completed": np.asarray(msg["completed_ids"]).tolist(),
+                                                  "actions": np.asarray(msg["actions"]).tolist(),
+                                                  "missing_intents": int(msg["missing_intents"])}, ns)
+        elif msg.get("source") == "channel":
+            self.rec.write_json("/mac/grants", {"t": int(msg["t"]), **msg["grants"]}, ns)
+            self.rec.write_json("/mac/outcomes", {"t": int(msg["t"]), **msg["outcomes"]}, ns)
+        elif msg.get("source") == "fault":
+            self.rec.write_json("/faults", {k: v for k, v in msg.items() if k not in ("v", "k")}, ns)
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass
+        self._stop = True
+        self._thread.join(timeout=10)
+        self.rec.close()

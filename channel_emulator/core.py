@@ -1,0 +1,128 @@
+"""The channel's step as pure calls, shared by batch mode and the channel process.
+
+``begin(t, positions)`` -> UL grants; ``uplink(t, packets, late)`` -> delivered UL packets and
+the agents the cloud may answer; ``downlink(t, packets, late)`` -> delivered DL packets. The
+FBL draws use one seeded generator in a fixed number of draws per step whatever arrives, so the
+channel process (deadlines off) reproduces batch mode exactly; a packet that misses its
+deadline is counted as ``lost_deadline`` and never as an FBL loss.
+
+An exchange (the paper's c~_i) is attempted for each UL-granted agent and succeeds when its UL
+and then its DL are delivered.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from services.mapf.grid import Grid
+from services.mapf.fov import fov_peers
+from services.radio.config import RadioConfig
+
+from .air import AirInterface
+
+
+class ChannelCore:
+    def __init__(self, grid: Grid, cfg):
+        self.grid = grid
+        self.fov = int(cfg.fov)
+        radio = RadioConfig(**cfg.radio) if cfg.radio else RadioConfig()
+        self.air = AirInterface(grid, radio, cfg.scheduler, float(cfg.rch), int(cfg.agents), int(cfg.seed),
+                                ideal=cfg.channel == "ideal")
+        self.rng = np.random.default_rng([int(cfg.seed), 6])
+        self.n = int(cfg.agents)
+        self._totals = {"ul": _zero(), "dl": _zero()}
+        self._reset_step()
+
+    def _reset_step(self) -> None:
+        self._step = {"ul": _zero(), "dl": _zero(), "exchanges": _zero()}
+        self._rec_grants: dict = {}
+        self._rec_out: dict = {}
+
+    # -------------------------------------------------------------- phases
+    def begin(self, t: int, positions: np.ndarray):
+        self._reset_step()
+        self.t = t
+        self.positions = np.asarray(positions, np.int64)
+        ptr, peers = fov_peers(self.grid, self.positions, self.fov)
+        self.grants = self.air.grants(t, self.positions, ptr, peers, self.rng)
+        self._rec_grants = {"ul_ids": np.asarray(self.grants.ul_ids).tolist(),
+                            "ul_rbs": np.asarray(self.grants.ul_rbs).tolist()}
+        return self.grants
+
+    def uplink(self, t: int, packets: dict[int, bytes], late: set[int] | None = None):
+        late = late or set()
+        g = self.grants
+        ids = np.asarray(g.ul_ids, np.int64)
+        bits = np.array([8 * len(packets[i]) if i in packets else 0 for i in ids.tolist()], np.int64)
+        ok = self.air.uplink(g, bits, self.rng)  # fixed draws: one per granted agent
+        delivered = {}
+        for i, good, b in zip(ids.tolist(), np.asarray(ok).tolist(), bits.tolist()):
+            s = self._step["ul"]
+            if i not in packets:
+                continue  # the edge sent nothing (dead process): no attempt on the air
+            s["attempted"] += 1
+            if i in late:
+                s["lost_deadline"] += 1
+            elif good:
+                s["delivered"] += 1
+                delivered[i] = packets[i]
+            else:
+                s["lost_fbl"] += 1
+        self.dl = self.air.dl_grants(t, np.array(sorted(delivered), np.int64), None)
+        answer = np.asarray(self.dl.dl_ids, np.int64)
+        self._ul_attempts = {i for i in ids.tolist() if i in packets}
+        self._ul_fail_deadline = {i for i in self._ul_attempts if i in late}
+        self._ul_fail_fbl = self._ul_attempts - self._ul_fail_deadline - set(delivered)
+        self._rec_grants["dl_ids"] = answer.tolist()
+        self._rec_out = {"ul_delivered": sorted(delivered), "ul_lost_fbl": sorted(self._ul_fail_fbl),
+                         "ul_lost_deadline": sorted(self._ul_fail_deadline)}
+        return delivered, answer
+
+    def downlink(self, t: int, packets: dict[int, bytes] | None, late: set[int] | None = None) -> dict[int, bytes]:
+        """``packets`` None: the cloud's DL batch never arrived in time (every DL lost to the deadline)."""
+        late = set(late or ())
+        answer = np.asarray(self.dl.dl_ids, np.int64)
+        pk = packets or {}
+        bits = np.array([8 * len(pk[i]) if i in pk else 0 for i in answer.tolist()], np.int64)
+        ok = self.air.downlink(self.dl, bits, self.rng)
+        delivered = {}
+        s = self._step["dl"]
+        lost_deadline = set(self._ul_fail_deadline)
+        lost_fbl = set(self._ul_fail_fbl)
+        for i, good in zip(answer.tolist(), np.asarray(ok).tolist()):
+            s["attempted"] += 1
+            if packets is None or i not in pk or i in late:
+                s["lost_deadline"] += 1
+                lost_deadline.add(i)
+            elif good:
+                s["delivered"] += 1
+                delivered[i] = pk[i]
+            else:
+                s["lost_fbl"] += 1
+                lost_fbl.add(i)
+        ex = self._step["exchanges"]
+        ex["attempted"] = len(self._ul_attempts)
+        ex["delivered"] = len(delivered)
+        ex["lost_deadline"] = len(lost_deadline)
+        ex["lost_fbl"] = len(lost_fbl)
+        # UL delivered but not answered (DL budget) is neither: counted as not granted a DL.
+        ex["not_answered"] = ex["attempted"] - ex["delivered"] - ex["lost_deadline"] - ex["lost_fbl"]
+        for k in ("ul", "dl"):
+            for kk, v in self._step[k].items():
+                self._totals[k][kk] += v
+        self._rec_out.update({"dl_delivered": sorted(delivered), "dl_lost_fbl": sorted(lost_fbl - self._ul_fail_fbl),
+                              "dl_lost_deadline": sorted(lost_deadline - self._ul_fail_deadline)})
+        return delivered
+
+    # -------------------------------------------------------------- accounting
+    def step_counts(self) -> dict:
+        return self._step
+
+    def step_record(self) -> tuple[dict, dict]:
+        return self._rec_grants, self._rec_out
+
+    def link_totals(self) -> dict:
+        return {"ul": dict(self._totals["ul"]), "dl": dict(self._totals["dl"])}
+
+
+def _zero() -> dict:
+    return {"attempted": 0, "delivered": 0, "lost_fbl": 0, "lost_deadline": 0}

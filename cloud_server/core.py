@@ -1,0 +1,74 @@
+"""What the cloud does in a control step, as pure functions of what reached it.
+
+The cloud never sees ground truth. Its picture of the fleet is a :class:`Belief` refreshed only
+by delivered UL packets (a sender reports itself and the peers in its FOV); between deliveries
+an agent's entry is stale, and ``last_seen`` says how stale. Goals are always known: the cloud
+is the warehouse's task manager.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from services.bus import packets
+from services.mapf.controller import CloudController, CloudView
+
+
+class Belief:
+    def __init__(self, num_agents: int, d_h: int | None = None):
+        self.n = num_agents
+        self.positions = np.full(num_agents, -1, np.int64)
+        self.last_seen = np.full(num_agents, -1, np.int64)
+        self.hidden = None if d_h is None else np.zeros((num_agents, d_h), np.float32)
+
+    def update(self, t: int, ul: dict[int, bytes], width: int) -> tuple[np.ndarray, int]:
+        """Apply delivered UL packets (agent -> bytes). Returns (reported mask, undecodable count)."""
+        reported = np.zeros(self.n, bool)
+        bad = 0
+        for _, data in sorted(ul.items()):
+            try:
+                msg = packets.decode_ul(data)
+            except packets.WireError:
+                bad += 1
+                continue
+            ids = msg.ids
+            rc = np.concatenate([msg.sender_pos[None, :], msg.peer_pos.reshape(-1, 2)], axis=0)
+            ok = (ids >= 0) & (ids < self.n)
+            self.positions[ids[ok]] = rc[ok, 0] * width + rc[ok, 1]
+            self.last_seen[ids[ok]] = t
+            reported[ids[ok]] = True
+            if msg.hidden is not None and self.hidden is not None and msg.hidden.shape[1] == self.hidden.shape[1]:
+                self.hidden[ids[ok]] = msg.hidden[ok]
+        return reported, bad
+
+    def view(self, t: int, goals: np.ndarray, reported: np.ndarray, answer: np.ndarray) -> CloudView:
+        return CloudView(t, self.positions.copy(), self.last_seen.copy(), np.asarray(goals, np.int64).copy(),
+                         reported, answer, None if self.hidden is None else self.hidden.copy())
+
+
+def dl_packets(t: int, controller: CloudController, view: CloudView, peers_of: dict[int, np.ndarray]) -> dict[int, bytes]:
+    """Plan and encode one DL packet per answered agent: its own logits first, then those of the
+    peers it reported in its FOV (the paper's DL bundle, ``b0 + b1 |FOV|``)."""
+    answer = np.flatnonzero(view.answer)
+    if len(answer) == 0:
+        return {}
+    logits = np.asarray(controller.plan(view), np.float32)
+    # An override travels as actions (8 bit per agent), a residual as quantized logits.
+    actions = np.argmax(logits, axis=1) if controller.mode == "override" else None
+    out = {}
+    for a in answer:
+        ids = np.concatenate([[a], peers_of.get(int(a), np.zeros(0, np.int64))]).astype(np.int64)
+        if actions is not None:
+            out[int(a)] = packets.encode_dl(t, int(a), ids, actions=actions[ids])
+        else:
+            out[int(a)] = packets.encode_dl(t, int(a), ids, logits=logits[ids])
+    return out
+
+
+def ul_peers(ul: dict[int, bytes]) -> dict[int, np.ndarray]:
+    out = {}
+    for a, data in ul.items():
+        try:
+            out[int(a)] = packets.decode_ul(data).peer_ids
+        except packets.WireError:
+            continue
+    return out

@@ -1,0 +1,62 @@
+"""The cloud process: delivered UL in, DL out. Only moves bytes and keeps time; the belief and
+the plan come from :mod:`cloud_server.core` (the same calls batch mode makes).
+
+Per step it needs the task manager's goals (``state`` messages: the cloud reads only the goals
+field, it is the task manager) and the channel's ``ulrx`` (delivered UL packets and the agents
+it may answer). Its compute time travels with the DL batch so the channel can hold it against
+the cloud deadline: a slow cloud genuinely loses its DL.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from services.bus.node import Node
+from services.mapf.grid import Grid
+from services.mapf.heuristics import DistanceCache
+
+from .core import Belief, dl_packets, ul_peers
+
+
+def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, steps: int) -> dict:
+    keys = node.keys
+    controller.reset(grid, num_agents, DistanceCache(grid), seed)
+    belief = Belief(num_agents)
+    node.subscribe(keys.state)
+    node.subscribe(keys.ulrx)
+    node.subscribe(keys.control)
+    node.announce("cloud")
+    goals: dict[int, np.ndarray] = {}
+    pending: dict[int, dict] = {}
+    stats = {"steps": 0, "compute_s": [], "bad_ul": 0}
+    while True:
+        item = node.get(0.05)
+        if item is None:
+            continue
+        kind, msg, recv_ns, _ = item
+        if kind == "control" and msg["cmd"] == "quit":
+            break
+        if kind == "state":
+            goals[int(msg["t"])] = np.asarray(msg["goals"], np.int64)  # goals only: never positions
+        elif kind == "ulrx":
+            pending[int(msg["t"])] = msg
+        for t in sorted(t for t in pending if t in goals):
+            m = pending.pop(t)
+            c0 = time.perf_counter()
+            ul = {int(a): b for a, b in m["packets"].items()}
+            reported, bad = belief.update(t, ul, grid.width)
+            answer = np.zeros(num_agents, bool)
+            ans = np.asarray(m["answer"], np.int64)
+            answer[ans[(ans >= 0) & (ans < num_agents)]] = True
+            view = belief.view(t, goals[t], reported, answer)
+            out = dl_packets(t, controller, view, ul_peers(ul))
+            compute = time.perf_counter() - c0
+            node.publish(keys.dltx, "dltx", t=t, packets=out, compute_s=compute, sent_ns=time.time_ns())
+            stats["compute_s"].append(compute)
+            stats["bad_ul"] += bad
+            stats["steps"] += 1
+            for old in [k for k in goals if k <= t]:
+                del goals[old]
+    stats["bad_messages"] = node.bad_messages
+    return stats

@@ -1,0 +1,122 @@
+"""A process's attachment to the bus: publishers, one inbox, liveliness, bad-message counting.
+
+Zenoh callbacks run on a zenoh thread and compete for the GIL, so they only decode and push
+``(kind, msg, recv_ns, key)`` into one thread-safe inbox; the process's main loop does the
+work. Undecodable or wrong-version messages are counted in ``bad_messages`` and dropped.
+"""
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+import zenoh
+
+from . import schemas
+from .keys import Keys
+from .session import BLOCK
+
+
+class Node:
+    def __init__(self, session: "zenoh.Session", keys: Keys, role: str, raw_tap=None):
+        self.session = session
+        self.keys = keys
+        self.role = role
+        self.inbox: "queue.Queue[tuple[str, dict, int, str]]" = queue.Queue()
+        self.bad_messages = 0
+        self.received = 0
+        self._pubs: dict[str, "zenoh.Publisher"] = {}
+        self._subs = []
+        self._alive: set[str] = set()
+        self._alive_lock = threading.Lock()
+        self._alive_events: "queue.Queue[tuple[str, bool]]" = queue.Queue()
+        self._token = None
+        self._raw_tap = raw_tap
+
+    # ------------------------------------------------------------ publishing
+    def publish(self, key: str, kind: str, **fields) -> int:
+        data = schemas.encode(kind, **fields)
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=BLOCK)
+            self._pubs[key] = pub
+        pub.put(data)
+        return len(data)
+
+    # ------------------------------------------------------------ receiving
+    def subscribe(self, key: str) -> None:
+        def on_sample(sample, _inbox=self.inbox):
+            now = time.time_ns()
+            data = sample.payload.to_bytes()
+            try:
+                msg = schemas.decode(data)
+            except schemas.WireError:
+                self.bad_messages += 1
+                return
+            self.received += 1
+            _inbox.put((msg["k"], msg, now, str(sample.key_expr)))
+
+        self._subs.append(self.session.declare_subscriber(key, on_sample))
+
+    def get(self, timeout: float | None) -> tuple[str, dict, int, str] | None:
+        try:
+            return self.inbox.get(timeout=timeout) if timeout is None or timeout > 0 else self.inbox.get_nowait()
+        except queue.Empty:
+            return None
+
+    # ------------------------------------------------------------ liveliness
+    def announce(self, name: str | None = None) -> None:
+        self._token = self.session.liveliness().declare_token(self.keys.alive(name or self.role))
+
+    def watch_alive(self) -> None:
+        prefix = self.keys.alive("")
+
+        def on_token(sample):
+            name = str(sample.key_expr)[len(prefix):]
+            up = sample.kind == zenoh.SampleKind.PUT
+            with self._alive_lock:
+                (self._alive.add if up else self._alive.discard)(name)
+            self._alive_events.put((name, up))
+
+        self._subs.append(self.session.liveliness().declare_subscriber(self.keys.alive_all, on_token, history=True))
+
+    def alive(self) -> set[str]:
+        with self._alive_lock:
+            return set(self._alive)
+
+    def alive_events(self) -> list[tuple[str, bool]]:
+        out = []
+        while True:
+            try:
+                out.append(self._alive_events.get_nowait())
+            except queue.Empty:
+                return out
+
+    def wait_alive(self, names: set[str], timeout: float) -> set[str]:
+        """Block until every name is alive; returns the missing ones on timeout."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            missing = names - self.alive()
+            if not missing:
+                return set()
+            time.sleep(0.01)
+        return names - self.alive()
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:
+                pass
+        for p in self._pubs.values():
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        self._subs.clear()
+        self._pubs.clear()

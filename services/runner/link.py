@@ -1,0 +1,82 @@
+"""Batch mode's cloud link: the service-mode pipeline with the bus taken out.
+
+    grants(t) from the positions the radio sees -> UL packets of granted agents (real bytes) ->
+    UL FBL draws -> cloud belief update -> DL grants -> cloud plan -> DL packets (real bytes) ->
+    DL FBL draws -> final logits at the edge
+
+Every call here is the same call the service processes make (channel_emulator.core,
+cloud_server.core, edge_agent.core), in the same order with the same seeded streams, which is
+why ``--lockstep`` service mode reproduces batch mode exactly.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from channel_emulator.core import ChannelCore
+from cloud_server.core import Belief, dl_packets, ul_peers
+from edge_agent import core as edge
+from services.mapf.controller import Observation
+from services.mapf.grid import Grid
+from services.mapf.heuristics import DistanceCache
+from services.runner.config import RunConfig
+from services.runner.controllers import CONTROLLERS
+from services.runner.summary import empty_packets
+
+
+class LinkStep:
+    def __init__(self, final_logits, connected, ul_granted, ul_ok, dl_granted, dl_ok, counts, record):
+        self.final_logits = final_logits
+        self.connected = connected  # c~_i: UL delivered and DL delivered this step
+        self.ul_granted = ul_granted
+        self.ul_ok = ul_ok
+        self.dl_granted = dl_granted
+        self.dl_ok = dl_ok
+        self._counts = counts
+        self._record = record
+
+    def counts(self) -> dict:
+        return self._counts
+
+    def record(self) -> tuple[dict, dict]:
+        return self._record
+
+
+class CloudLink:
+    def __init__(self, cfg: RunConfig, grid: Grid, cache: DistanceCache):
+        self.cfg = cfg
+        self.grid = grid
+        self.channel = ChannelCore(grid, cfg)
+        self.cloud = CONTROLLERS[cfg.controller].make_cloud(tau_ms=cfg.tau_ms)
+        self.cloud.reset(grid, cfg.agents, cache, cfg.seed)
+        self.belief = Belief(cfg.agents)
+        self.totals = empty_packets()
+
+    def step(self, obs: Observation, local: np.ndarray, goals: np.ndarray | None = None) -> LinkStep:
+        t, n = obs.t, obs.n
+        ch = self.channel
+        grants = ch.begin(t, obs.positions)
+        granted = np.zeros(n, bool)
+        granted[grants.ul_ids] = True
+        ul = edge.ul_packets(obs, granted, getattr(self, "hidden", None), self.grid.width)
+        delivered_ul, answer = ch.uplink(t, ul)
+        reported, _ = self.belief.update(t, delivered_ul, self.grid.width)
+        answer_mask = np.zeros(n, bool)
+        answer_mask[answer] = True
+        view = self.belief.view(t, obs.goals if goals is None else goals, reported, answer_mask)
+        dl = dl_packets(t, self.cloud, view, ul_peers(delivered_ul))
+        delivered_dl = ch.downlink(t, dl)
+        cloud_logits, got = edge.dl_logits(obs, delivered_dl, self.cloud.mode)
+        final = edge.final_logits(local, cloud_logits, got, self.cloud.mode)
+        counts = ch.step_counts()
+        for k in self.totals:
+            self.totals[k] += counts["exchanges"].get(k, 0)
+        ul_ok = np.zeros(n, bool)
+        ul_ok[list(delivered_ul)] = True
+        row = {"connected": int(got.sum()), "ul_granted": int(granted.sum()), "ul_ok": int(ul_ok.sum()),
+               "dl_granted": int(answer_mask.sum()), "dl_ok": int(got.sum())}
+        return LinkStep(final, got, granted, ul_ok, answer_mask, got, row, ch.step_record())
+
+    def summary(self) -> dict:
+        out = {"packets": dict(self.totals)}
+        out["packets"].update(self.channel.link_totals())
+        return out

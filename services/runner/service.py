@@ -1,0 +1,287 @@
+"""The launcher: service mode as one command.
+
+Opens the router (embedded: this process, on a free loopback port), starts the world, the
+channel, the cloud (when the controller has one) and ``edge_processes`` edge processes as
+separate OS processes (``cdc world|channel|cloud|edge``), waits for every liveliness token,
+sends ``start``, records every bus message to MCAP while streaming progress, then stops
+everything cleanly: a ``quit`` message, SIGTERM after a grace period, SIGKILL after another,
+and every child reaped by PID.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from services.bus import schemas
+from services.bus.keys import Keys, edge_partition
+from services.bus.node import Node
+from services.bus.session import open_router
+from services.bus.timing import StepTiming
+from services.runner.config import RunConfig
+from services.runner.controllers import CONTROLLERS
+from services.runner.summary import percentiles_ms
+
+READY_TIMEOUT_S = 60.0
+
+
+class ServiceError(RuntimeError):
+    pass
+
+
+def timing_for(cfg: RunConfig) -> StepTiming:
+    from services.radio.config import RadioConfig
+
+    air = RadioConfig(**{k: v for k, v in cfg.radio.items() if k in RadioConfig.__dataclass_fields__}).t_slot_s
+    return StepTiming(tpkt=cfg.tpkt, lockstep=cfg.lockstep, air_s=air)
+
+
+class Launch:
+    """One running service-mode experiment (processes, router, recorder)."""
+
+    def __init__(self, cfg: RunConfig, run_dir: str | Path | None = None, run_id: str | None = None,
+                 endpoint: str | None = None, env: dict | None = None):
+        self.cfg = cfg.validate()
+        self.run_id = run_id or uuid.uuid4().hex[:12]
+        self.keys = Keys(self.run_id)
+        self.run_dir = Path(run_dir or Path("runs") / self.run_id)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.spec = CONTROLLERS[cfg.controller]
+        self.has_cloud = self.spec.cloud is not None
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.router = None
+        self.endpoint = endpoint
+        self._env = env
+        (self.run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+
+    # ------------------------------------------------------------------ processes
+    def _spawn(self, role: str, name: str, extra: list[str]) -> None:
+        cmd = [sys.executable, "-m", "services.cli", role, "--endpoint", self.endpoint, "--run-id", self.run_id,
+               "--config", str(self.run_dir / "config.json"), *extra]
+        log = open(self.run_dir / f"{name.replace('/', '-')}.log", "ab")
+        env = dict(os.environ if self._env is None else self._env)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        if not env.get("ZENOH_RUNTIME", "x").strip():
+            env.pop("ZENOH_RUNTIME")
+        self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                            start_new_session=True)
+        log.close()
+
+    def start_edge(self, k: int) -> None:
+        r = edge_partition(self.cfg.agents, self.cfg.edge_processes)[k]
+        self._spawn("edge", f"edge/{k}", ["--edge-index", str(k), "--agents", f"{r.start}-{r.stop - 1}"])
+
+    def start_cloud(self) -> None:
+        self._spawn("cloud", "cloud", [])
+
+    def expected(self) -> set[str]:
+        names = {"world", "channel"} | {f"edge/{k}" for k in range(self.cfg.edge_processes)}
+        if self.has_cloud:
+            names.add("cloud")
+        return names
+
+    def start(self) -> None:
+        if self.endpoint is None:
+            self.router, self.endpoint = open_router()
+        from services.bus.session import client
+
+        self.session = self.router if self.router is not None else client(self.endpoint)
+        self.node = Node(self.session, self.keys, "launcher")
+        self.node.watch_alive()
+        self._spawn("world", "world", [])
+        self._spawn("channel", "channel", [])
+        if self.has_cloud:
+            self.start_cloud()
+        for k in range(self.cfg.edge_processes):
+            self.start_edge(k)
+        missing = self.node.wait_alive(self.expected(), READY_TIMEOUT_S)
+        if missing:
+            self.stop()
+            raise ServiceError(f"service: processes never became ready: {', '.join(sorted(missing))} "
+                               f"(logs in {self.run_dir})")
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        p = self.procs.get(name)
+        if p is not None and p.poll() is None:
+            os.kill(p.pid, sig)
+            p.wait(timeout=10)
+
+    def stop(self, grace_s: float = 3.0) -> None:
+        try:
+            self.node.publish(self.keys.control, "control", cmd="quit")
+        except Exception:
+            pass
+        deadline = time.monotonic() + grace_s
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.05, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=5)
+        try:
+            self.node.close()
+            if self.router is None:
+                self.session.close()
+        except Exception:
+            pass
+        if self.router is not None:
+            self.router.close()
+            self.router = None
+
+    def pids(self) -> list[int]:
+        return [p.pid for p in self.procs.values()]
+
+
+def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None = None,
+                stop: threading.Event | None = None, run_dir: str | Path | None = None,
+                faults: Callable[["Launch", int], None] | None = None) -> dict:
+    """Run one service-mode experiment to the end; returns the same summary as batch mode plus
+    ``latency``, ``deadline_misses`` and ``packets.lost_deadline``. ``faults(launch, t)`` is
+    called after each step (tests inject process kills there)."""
+    from services.runner.recording import BusRecorder
+
+    launch = Launch(cfg, run_dir)
+    t_start = time.perf_counter()
+    launch.start()
+    rec_path = cfg.record or str(launch.run_dir / "recording.mcap")
+    recorder = BusRecorder(rec_path, cfg, launch.node, launch.keys)
+    bar = None
+    if progress and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, desc="steps", unit="step", file=sys.stderr, leave=False)
+    finals: dict[str, dict] = {}
+    launch.node.subscribe(launch.keys.metrics)
+    launch.node.publish(launch.keys.control, "control", cmd="start", start_ns=time.time_ns() + int(0.2e9))
+    last_t = -1
+    try:
+        while "world" not in finals:
+            if stop is not None and stop.is_set():
+                launch.node.publish(launch.keys.control, "control", cmd="quit")
+                deadline = time.monotonic() + 5
+                while "world" not in finals and time.monotonic() < deadline:
+                    _drain(launch, finals, on_step, bar, recorder, timeout=0.1)
+                break
+            t = _drain(launch, finals, on_step, bar, recorder, timeout=0.1)
+            if t is not None and t > last_t:
+                last_t = t
+                if faults is not None:
+                    faults(launch, t)
+            if launch.procs["world"].poll() is not None and "world" not in finals:
+                _drain(launch, finals, on_step, bar, recorder, timeout=0.5)
+                if "world" not in finals:
+                    raise ServiceError(f"service: the world process exited early "
+                                       f"(code {launch.procs['world'].returncode}; see {launch.run_dir}/world.log)")
+        # Collect the other processes' final reports.
+        launch.node.publish(launch.keys.control, "control", cmd="quit")
+        want = {"channel"} | ({"cloud"} if launch.has_cloud and launch.procs["cloud"].poll() is None else set())
+        want |= {name for name, p in launch.procs.items() if name.startswith("edge/") and p.poll() is None}
+        deadline = time.monotonic() + 5
+        while not want <= set(finals) and time.monotonic() < deadline:
+            _drain(launch, finals, on_step, bar, recorder, timeout=0.1)
+    finally:
+        if bar:
+            bar.close()
+        launch.stop()
+        recorder.close()
+    summary = finals["world"]["summary"]
+    summary = _merge(summary, finals, cfg, launch)
+    summary["wall_s"] = round(time.perf_counter() - t_start, 3)
+    summary["recording"] = rec_path
+    summary["run_dir"] = str(launch.run_dir)
+    summary["plot"] = _plot(summary, launch.run_dir)
+    (launch.run_dir / "summary.json").write_text(json.dumps(summary))
+    return summary
+
+
+def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
+    last = None
+    item = launch.node.get(timeout)
+    while item is not None:
+        kind, msg, recv_ns, key = item
+        if kind == "metrics":
+            src = msg.get("source")
+            if msg.get("final"):
+                finals[src] = msg
+            elif src == "world":
+                last = int(msg["t"])
+                if bar:
+                    bar.update(1)
+                if on_step is not None:
+                    on_step(msg)
+        item = launch.node.get(0)
+    return last
+
+
+def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: Launch) -> dict:
+    world = summary.pop("world")
+    ch = finals.get("channel", {}).get("stats", {})
+    cl = finals.get("cloud", {}).get("stats", {})
+    packets = summary["packets"]
+    for k in ("attempted", "delivered", "lost_fbl", "lost_deadline"):
+        packets[k] = int(ch.get("exchanges", {}).get(k, 0))
+    for link in ("ul", "dl"):
+        if link in ch:
+            packets[link] = ch[link]
+    summary["latency"] = {
+        "ul": percentiles_ms(ch.get("ul_latency_s", [])),
+        "cloud": percentiles_ms(ch.get("cloud_latency_s", [])),
+        "dl": percentiles_ms([x for k, f in finals.items() if k.startswith("edge/")
+                              for x in f.get("stats", {}).get("dl_latency_s", [])]),
+        "step": percentiles_ms(world["step_s"]),
+        "overhead": percentiles_ms(world["overhead_s"]),
+    }
+    summary["deadline_misses"] = int(world["miss_steps"] + 0)
+    summary["deadline_breakdown"] = {"missing_intents": world["missing_intents"],
+                                     "ul_late": int(ch.get("ul_late_steps", 0)),
+                                     "cloud_late": int(ch.get("cloud_late_steps", 0))}
+    miss_steps = set(ch.get("late_steps", [])) | set(world.get("late_steps", []))
+    summary["deadline_misses"] = max(summary["deadline_misses"], len(miss_steps))
+    summary["faults"] = world["faults"]
+    summary["bad_messages"] = {"world": world["bad_messages"], "channel": ch.get("bad_messages", 0),
+                               "cloud": cl.get("bad_messages", 0)}
+    summary["timing"] = timing_for(cfg).to_dict()
+    summary["stopped"] = bool(world.get("stopped"))
+    summary["run_id"] = launch.run_id
+    return summary
+
+
+def _plot(summary: dict, run_dir: Path) -> str | None:
+    series = summary.get("series") or []
+    if not series:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = [r["t"] for r in series]
+    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    ax[0].plot(t, [r["tnct"] for r in series], color="tab:blue")
+    ax[0].set_ylabel("TNCT (cumulative)")
+    ax[1].plot(t, [r.get("connected", 0) for r in series], label="UL-DL exchange ok", color="tab:green")
+    ax[1].set_ylabel("agents")
+    ax[1].set_xlabel("step")
+    ax[1].legend(loc="upper right")
+    fig.tight_layout()
+    path = run_dir / "timeline.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return str(path)
