@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: setup
-	.venv/bin/cdc run
+	.venv/bin/cdc run --mode service
 
 test: setup
 	$(PY) -m pytest

@@ -21,12 +21,16 @@ from .air import AirInterface
 
 
 class ChannelCore:
-    def __init__(self, grid: Grid, cfg):
+    def __init__(self, grid: Grid, cfg, hidden_dim: int = 0):
         self.grid = grid
         self.fov = int(cfg.fov)
-        radio = RadioConfig(**cfg.radio) if cfg.radio else RadioConfig()
+        overrides = dict(cfg.radio or {})
+        # Scheduling sizes follow what the edges really send: controllers without recurrent
+        # state carry no hidden vectors (the FBL draw always charges the real bytes anyway).
+        overrides.setdefault("hidden_dim", int(hidden_dim))
+        radio = RadioConfig(**overrides)
         self.air = AirInterface(grid, radio, cfg.scheduler, float(cfg.rch), int(cfg.agents), int(cfg.seed),
-                                ideal=cfg.channel == "ideal")
+                                ideal=cfg.channel == "ideal", fov=self.fov)
         self.rng = np.random.default_rng([int(cfg.seed), 6])
         self.n = int(cfg.agents)
         self._totals = {"ul": _zero(), "dl": _zero()}
@@ -44,18 +48,23 @@ class ChannelCore:
         self.positions = np.asarray(positions, np.int64)
         ptr, peers = fov_peers(self.grid, self.positions, self.fov)
         self.grants = self.air.grants(t, self.positions, ptr, peers, self.rng)
-        self._rec_grants = {"ul_ids": np.asarray(self.grants.ul_ids).tolist(),
-                            "ul_rbs": np.asarray(self.grants.ul_rbs).tolist()}
-        return self.grants
+        self.ul_ids = np.flatnonzero(self.grants.rbs > 0)
+        self._rec_grants = {"ul_ids": self.ul_ids.tolist(), "ul_rbs": self.grants.rbs[self.ul_ids].tolist(),
+                            "ul_snr_db": np.round(self.grants.snr_db[self.ul_ids], 2).tolist()}
+        return self.ul_ids, self.grants.rbs[self.ul_ids]
 
     def uplink(self, t: int, packets: dict[int, bytes], late: set[int] | None = None):
         late = late or set()
         g = self.grants
-        ids = np.asarray(g.ul_ids, np.int64)
-        bits = np.array([8 * len(packets[i]) if i in packets else 0 for i in ids.tolist()], np.int64)
-        ok = self.air.uplink(g, bits, self.rng)  # fixed draws: one per granted agent
+        ids = self.ul_ids
+        bits = np.zeros(self.n, np.int64)
+        for i in ids.tolist():
+            if i in packets:
+                bits[i] = 8 * len(packets[i])
+        res = self.air.uplink(g, self.rng, bits)  # fixed draws whatever arrived
+        ok = res.delivered[ids]
         delivered = {}
-        for i, good, b in zip(ids.tolist(), np.asarray(ok).tolist(), bits.tolist()):
+        for i, good in zip(ids.tolist(), ok.tolist()):
             s = self._step["ul"]
             if i not in packets:
                 continue  # the edge sent nothing (dead process): no attempt on the air
@@ -67,8 +76,11 @@ class ChannelCore:
                 delivered[i] = packets[i]
             else:
                 s["lost_fbl"] += 1
-        self.dl = self.air.dl_grants(t, np.array(sorted(delivered), np.int64), None)
-        answer = np.asarray(self.dl.dl_ids, np.int64)
+        ul_mask = np.zeros(self.n, bool)
+        ul_mask[list(delivered)] = True
+        self.dl = self.air.dl_grants(g, ul_mask, None)
+        answer = np.flatnonzero(self.dl.rbs > 0)
+        self.answer = answer
         self._ul_attempts = {i for i in ids.tolist() if i in packets}
         self._ul_fail_deadline = {i for i in self._ul_attempts if i in late}
         self._ul_fail_fbl = self._ul_attempts - self._ul_fail_deadline - set(delivered)
@@ -80,10 +92,13 @@ class ChannelCore:
     def downlink(self, t: int, packets: dict[int, bytes] | None, late: set[int] | None = None) -> dict[int, bytes]:
         """``packets`` None: the cloud's DL batch never arrived in time (every DL lost to the deadline)."""
         late = set(late or ())
-        answer = np.asarray(self.dl.dl_ids, np.int64)
+        answer = self.answer
         pk = packets or {}
-        bits = np.array([8 * len(pk[i]) if i in pk else 0 for i in answer.tolist()], np.int64)
-        ok = self.air.downlink(self.dl, bits, self.rng)
+        bits = np.array(self.dl.bits, np.int64)
+        for i in answer.tolist():
+            if i in pk:
+                bits[i] = 8 * len(pk[i])
+        ok = self.air.downlink(self.dl, bits, self.rng).delivered[answer]
         delivered = {}
         s = self._step["dl"]
         lost_deadline = set(self._ul_fail_deadline)

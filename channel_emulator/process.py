@@ -30,13 +30,13 @@ def _idle(node: Node) -> dict:
             return {"steps": 0, "bad_messages": node.bad_messages}
 
 
-def run_channel(node: Node, cfg, grid: Grid, timing: StepTiming, has_cloud: bool) -> dict:
+def run_channel(node: Node, cfg, grid: Grid, timing: StepTiming, has_cloud: bool, hidden_dim: int = 0) -> dict:
     keys = node.keys
     if not has_cloud:
         return _idle(node)
     from .core import ChannelCore
 
-    core = ChannelCore(grid, cfg)
+    core = ChannelCore(grid, cfg, hidden_dim=hidden_dim)
     parts = edge_partition(cfg.agents, cfg.edge_processes)
     edge_of = np.zeros(cfg.agents, np.int64)
     for k, r in enumerate(parts):
@@ -90,9 +90,8 @@ def run_channel(node: Node, cfg, grid: Grid, timing: StepTiming, has_cloud: bool
             last_t[0] = t
             for key in [k for k in buffered if k[1] < t]:
                 del buffered[key]
-            grants = core.begin(t, np.asarray(st["pos"], np.int64))
-            ul_ids = np.asarray(grants.ul_ids, np.int64)
-            node.publish(keys.grants, "grants", t=t, ul_ids=ul_ids, ul_rbs=np.asarray(grants.ul_rbs, np.int64))
+            ul_ids, ul_rbs = core.begin(t, np.asarray(st["pos"], np.int64))
+            node.publish(keys.grants, "grants", t=t, ul_ids=ul_ids, ul_rbs=ul_rbs)
             if not has_cloud:
                 stats["steps"] += 1
                 continue

@@ -90,10 +90,11 @@ def cmd_channel(args) -> int:
 
     cfg, node, session, timing = _setup(args)
     grid = resolve_map(cfg.map, cfg.maps_dir)
-    has_cloud = CONTROLLERS[cfg.controller].cloud is not None
+    spec = CONTROLLERS[cfg.controller]
+    hidden_dim = getattr(spec.make_edge(), "hidden_dim", 0) or 0
     stats = {}
     try:
-        stats = run_channel(node, cfg, grid, timing, has_cloud)
+        stats = run_channel(node, cfg, grid, timing, spec.cloud is not None, hidden_dim)
     finally:
         _finish(node, session, "channel", stats)
     return 0

@@ -51,6 +51,10 @@ class RunConfig:
     def validate(self) -> "RunConfig":
         from services.runner.controllers import CONTROLLERS
 
+        if not isinstance(self.agents, int) or isinstance(self.agents, bool) or self.agents <= 0:
+            raise ConfigError(f"agents: must be a positive integer, got {self.agents}")
+        if not isinstance(self.steps, int) or isinstance(self.steps, bool) or self.steps < 0:
+            raise ConfigError(f"steps: must be a non-negative integer, got {self.steps}")
         if self.mode not in MODES:
             raise ConfigError(f"mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.controller not in CONTROLLERS:

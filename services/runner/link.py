@@ -45,7 +45,8 @@ class CloudLink:
     def __init__(self, cfg: RunConfig, grid: Grid, cache: DistanceCache):
         self.cfg = cfg
         self.grid = grid
-        self.channel = ChannelCore(grid, cfg)
+        spec = CONTROLLERS[cfg.controller]
+        self.channel = ChannelCore(grid, cfg, hidden_dim=getattr(spec.make_edge(), "hidden_dim", 0) or 0)
         self.cloud = CONTROLLERS[cfg.controller].make_cloud(tau_ms=cfg.tau_ms)
         self.cloud.reset(grid, cfg.agents, cache, cfg.seed)
         self.belief = Belief(cfg.agents)
@@ -54,9 +55,9 @@ class CloudLink:
     def step(self, obs: Observation, local: np.ndarray, goals: np.ndarray | None = None) -> LinkStep:
         t, n = obs.t, obs.n
         ch = self.channel
-        grants = ch.begin(t, obs.positions)
+        ul_ids, _ = ch.begin(t, obs.positions)
         granted = np.zeros(n, bool)
-        granted[grants.ul_ids] = True
+        granted[ul_ids] = True
         ul = edge.ul_packets(obs, granted, getattr(self, "hidden", None), self.grid.width)
         delivered_ul, answer = ch.uplink(t, ul)
         reported, _ = self.belief.update(t, delivered_ul, self.grid.width)

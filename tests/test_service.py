@@ -1,0 +1,114 @@
+"""Service mode: real OS processes over a real Zenoh router on loopback.
+
+Bounded: small fleets, tens of steps, every run with a wall-clock timeout.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import psutil
+import pytest
+
+from services.recorder.mcap_writer import read_json
+from services.runner.batch import run_batch
+from services.runner.config import RunConfig
+from services.runner.controllers import CONTROLLERS
+from services.runner.service import run_service
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def _gone(pids):
+    for pid in pids:
+        if psutil.pid_exists(pid):
+            try:
+                if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                    return False
+            except psutil.NoSuchProcess:
+                pass
+    return True
+
+
+def test_lockstep_reproduces_batch_local(tmp_path):
+    cfg = dict(agents=24, steps=25, seed=3, edge_processes=3)
+    b = run_batch(RunConfig(**cfg))
+    s = run_service(RunConfig(mode="service", lockstep=True, **cfg), run_dir=tmp_path / "svc")
+    assert s["tnct"] == b["tnct"] > 0
+    assert s["events"] == b["events"]
+    assert s["steps"] == b["steps"] == 25
+    # Completions recorded on /world/state match the summary.
+    states = read_json(s["recording"], "/world/state")
+    assert states[-1]["completed"] == s["tnct"]
+    assert len(read_json(s["recording"], "/world/map")) == 1
+
+
+@pytest.mark.parametrize("controller", [c for c in ("reserve-astar", "pibt") if c in CONTROLLERS][:1])
+def test_lockstep_reproduces_batch_with_cloud(tmp_path, controller):
+    cfg = dict(agents=24, steps=20, seed=5, edge_processes=2, controller=controller, rch=0.5)
+    b = run_batch(RunConfig(**cfg))
+    s = run_service(RunConfig(mode="service", lockstep=True, **cfg), run_dir=tmp_path / "svc")
+    assert s["tnct"] == b["tnct"]
+    assert s["events"] == b["events"]
+    for k in ("attempted", "delivered", "lost_fbl"):
+        assert s["packets"][k] == b["packets"][k], k
+    assert s["packets"]["attempted"] > 0
+    assert s["packets"]["lost_deadline"] == 0
+    grants = read_json(s["recording"], "/mac/grants")
+    assert len(grants) == 20
+
+
+def test_clean_shutdown_and_edge_fault(tmp_path):
+    seen = {}
+
+    def faults(launch, t):
+        seen.setdefault("pids", launch.pids())
+        if t == 4 and "killed" not in seen:
+            seen["killed"] = launch.procs["edge/1"].pid
+            launch.kill("edge/1")
+        if t == 12 and "restarted" not in seen:
+            seen["restarted"] = True
+            launch.start_edge(1)
+            seen["pids2"] = launch.pids()
+
+    cfg = RunConfig(mode="service", agents=16, steps=40, seed=1, edge_processes=2, tpkt=0.06)
+    s = run_service(cfg, run_dir=tmp_path / "svc", faults=faults)
+    assert s["steps"] == 40
+    assert s["tnct"] > 0
+    events = [(f["process"], f["event"]) for f in s["faults"]]
+    assert ("edge/1", "leave") in events
+    assert ("edge/1", "join") in events
+    # The frozen agents' intents were missing while edge/1 was down, and only then.
+    missing = s["deadline_breakdown"]["missing_intents"]
+    assert 8 * 5 <= missing < 8 * 40
+    assert s["deadline_misses"] >= 5
+    # Every child process is gone (reaped by PID).
+    time.sleep(0.2)
+    assert _gone(seen["pids"]) and _gone(seen["pids2"])
+    # Agents of edge/1 (ids 8..15) stood still while it was down.
+    states = read_json(s["recording"], "/world/state")
+    by_t = {st["t"]: st for st in states}
+    frozen = [by_t[t]["positions"][8:16] for t in range(8, 12) if t in by_t]
+    assert len(frozen) >= 2 and all(f == frozen[0] for f in frozen)
+
+
+def test_malformed_messages_are_counted_not_fatal(tmp_path):
+    from services.bus.session import client
+
+    def faults(launch, t):
+        if t == 3:
+            s = client(launch.endpoint)
+            for key in (launch.keys.intent(0), launch.keys.obs(0), launch.keys.control):
+                s.put(key, b"\x00garbage\xff")
+            s.put(launch.keys.intent(0), b"\x82\xa1v\x63\xa1k\xa6intent")  # wrong version
+            big = b"\x00" * (17 * 2**20)
+            s.put(launch.keys.intent(0), big)  # oversized
+            s.close()
+
+    cfg = RunConfig(mode="service", agents=8, steps=15, seed=2, edge_processes=1, lockstep=True)
+    out = run_service(cfg, run_dir=tmp_path / "svc", faults=faults)
+    assert out["steps"] == 15
+    assert out["bad_messages"]["world"] >= 3
+    b = run_batch(RunConfig(agents=8, steps=15, seed=2))
+    assert out["tnct"] == b["tnct"]  # garbage changed nothing
