@@ -112,3 +112,30 @@ def test_malformed_messages_are_counted_not_fatal(tmp_path):
     assert out["bad_messages"]["world"] >= 3
     b = run_batch(RunConfig(agents=8, steps=15, seed=2))
     assert out["tnct"] == b["tnct"]  # garbage changed nothing
+
+
+@pytest.mark.skipif("reserve-astar" not in CONTROLLERS, reason="needs a cloud controller")
+def test_cloud_fault_falls_back_to_local_and_resumes(tmp_path):
+    seen = {}
+
+    def faults(launch, t):
+        if t == 5 and "killed" not in seen:
+            seen["killed"] = True
+            launch.kill("cloud")
+        if t == 14 and "restarted" not in seen:
+            seen["restarted"] = True
+            launch.start_cloud()
+
+    cfg = RunConfig(mode="service", agents=16, steps=40, seed=4, edge_processes=2, tpkt=0.08,
+                    controller="reserve-astar", rch=1.0, channel="ideal")
+    s = run_service(cfg, run_dir=tmp_path / "svc", faults=faults)
+    assert s["steps"] == 40
+    events = [(f["process"], f["event"]) for f in s["faults"]]
+    assert ("cloud", "leave") in events and ("cloud", "join") in events
+    conn = {r["t"]: r["connected"] for r in s["series"]}
+    assert any(conn[t] > 0 for t in range(0, 5))
+    assert all(conn[t] == 0 for t in range(8, 13))  # cloud down: local control only
+    assert any(conn[t] > 0 for t in range(25, 40))  # DL resumed after the restart
+    moved_while_down = sum(r["moved"] for r in s["series"] if 8 <= r["t"] < 13)
+    assert moved_while_down > 0
+    assert s["packets"]["lost_deadline"] > 0
