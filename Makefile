@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: setup
-	.venv/bin/cdc run --mode service
+	.venv/bin/cdc run --mode service --controller reserve-astar --rch 0.5 --edge-processes 4
 
 test: setup
 	$(PY) -m pytest

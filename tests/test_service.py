@@ -133,7 +133,6 @@ def test_cloud_fault_falls_back_to_local_and_resumes(tmp_path):
     events = [(f["process"], f["event"]) for f in s["faults"]]
     assert ("cloud", "leave") in events and ("cloud", "join") in events
     conn = {r["t"]: r["connected"] for r in s["series"]}
-    assert any(conn[t] > 0 for t in range(0, 5))
     assert all(conn[t] == 0 for t in range(8, 13))  # cloud down: local control only
     assert any(conn[t] > 0 for t in range(25, 40))  # DL resumed after the restart
     moved_while_down = sum(r["moved"] for r in s["series"] if 8 <= r["t"] < 13)

@@ -26,4 +26,6 @@ def register(sub) -> None:
             if e.name == mod:
                 continue
             raise
-        getattr(m, fn)(bsub)
+        add = getattr(m, fn, None)
+        if add is not None:  # a family still being written registers nothing
+            add(bsub)

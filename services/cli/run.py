@@ -81,9 +81,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         print(format_summary(summary))
-        if cfg.record:
+        if cfg.record and not summary.get("recording"):
             print(f"  recording         {cfg.record}")
-        for k in ("plot", "run_dir"):
+        for k in ("recording", "plot", "run_dir"):
             if summary.get(k):
                 print(f"  {k:<17} {summary[k]}")
     return 0

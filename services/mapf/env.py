@@ -25,10 +25,10 @@ import numpy as np
 
 from .grid import Grid, MapError
 from .heuristics import DistanceCache
-from .kernel import EVENT_NAMES, WAIT_NAMES, kernel_step
+from .kernel import EVENT_NAMES, WAIT_NAMES, actions_valid, step_all
 from .movingai import ScenEntry
 from .controller import Observation
-from .observe import observe_kernel
+from .observe import PaddedMaps, observe_all
 
 
 class ConfigError(ValueError):
@@ -80,11 +80,24 @@ class StepInfo:
 
 @dataclass
 class Episode:
-    """Running totals (a metrics wrapper composes these from StepInfo)."""
+    """Running totals (a metrics wrapper composes these from StepInfo).
+
+    ``counts`` holds the event counts (one per ``EVENT_NAMES`` bit) followed by one count per
+    ``WAIT_NAMES`` entry; the compiled step updates it in place, and ``event_counts`` /
+    ``wait_counts`` read it as dicts.
+    """
 
     completed: int = 0
-    event_counts: dict = field(default_factory=lambda: {k: 0 for k in EVENT_NAMES})
-    wait_counts: dict = field(default_factory=lambda: {k: 0 for k in WAIT_NAMES[1:]})
+    counts: np.ndarray = field(default_factory=lambda: np.zeros(len(EVENT_NAMES) + len(WAIT_NAMES), np.int64))
+
+    @property
+    def event_counts(self) -> dict:
+        return {k: int(self.counts[b]) for b, k in enumerate(EVENT_NAMES)}
+
+    @property
+    def wait_counts(self) -> dict:
+        off = len(EVENT_NAMES)
+        return {k: int(self.counts[off + w]) for w, k in enumerate(WAIT_NAMES) if w > 0}
 
 
 class LifelongEnv:
@@ -113,6 +126,8 @@ class LifelongEnv:
     def reset(self) -> Observation:
         seed = int(self.config.seed)
         self._rng_kernel = np.random.default_rng([seed, 1])
+        self._u_block = np.empty((0, 3, self.n))
+        self._u_next = 0
         self._rng_goals = np.random.default_rng([seed, 2])
         self.t = 0
         self.episode = Episode()
@@ -139,21 +154,18 @@ class LifelongEnv:
         self.occ = np.full(g.size, -1, np.int64)
         self.occ[self.pos] = np.arange(n)
         self._scratch = np.full(g.size, -1, np.int64)
-        self.goal_dist = np.empty((n, g.size), np.int32)
+        self._fov_size = int(self.config.fov)
+        self._pad = PaddedMaps(self._obstacles, self._fov_size // 2)
+        # Each agent's distance field, laid out padded for the observation kernel.
+        self._goal_pad = self._pad.empty_fields(n)
         self._refresh_fields(np.arange(n))
-        self._new_pos = np.empty(n, np.int64)
-        self._events = np.empty(n, np.uint8)
-        self._wait = np.empty(n, np.uint8)
-        f = self.config.fov
-        self._fov = np.empty((n, 3, f, f), np.float32)
-        self._mask = np.empty((n, 5), np.bool_)
-        self._peer_count = np.empty(n, np.int64)
-        self._peer_buf = np.empty((n, f * f), np.int64)
+        self._eps = tuple(float(e) for e in self.config.eps)
+        self._agent_ids = np.arange(n, dtype=np.int64)
         return self.observe()
 
     def _refresh_fields(self, agents: np.ndarray) -> None:
         for i in agents:
-            self.goal_dist[i] = self.cache.field(self.goals[i])
+            self._pad.set_field(self._goal_pad[i], self.cache.field(self.goals[i]))
 
     def _assign_random_goals(self, agents: np.ndarray) -> None:
         u = self._rng_goals.random(len(agents))
@@ -182,56 +194,54 @@ class LifelongEnv:
         actions = np.asarray(actions, dtype=np.int64)
         if actions.shape != (self.n,):
             raise ValueError(f"actions: expected shape ({self.n},), got {actions.shape}")
-        if actions.min(initial=0) < 0 or actions.max(initial=0) > 4:
+        if not actions_valid(actions):
             raise ValueError("actions: each action must be in 0..4 (stay, up, down, left, right)")
-        u = self._rng_kernel.random((3, self.n))
-        eps = self.config.eps
-        old = self.pos
-        kernel_step(old, actions, self.goals, u[0], u[1], u[2], self._nbr, float(eps[0]), float(eps[1]),
-                    float(eps[2]), self.occ, self._scratch, self._new_pos, self._events, self._wait)
-        moved = self._new_pos != old
-        self.pos = self._new_pos.copy()
-        completed = self.pos == self.goals
-        done = np.flatnonzero(completed)
-        if len(done):
+        u = self._kernel_uniforms()
+        e0, e1, e2 = self._eps
+        # The compiled step updates occ and the episode counts in place and returns fresh arrays
+        # (self.pos is replaced, never written in place).
+        self.pos, moved, events, wait, completed, nc = step_all(
+            self.pos, actions, self.goals, u, self._nbr, e0, e1, e2, self.occ, self._scratch, self.episode.counts)
+        if nc:
+            done = np.flatnonzero(completed)
             if self.scen is None:
                 self._assign_random_goals(done)
             else:
                 self._assign_scen_goals(done)
             self._refresh_fields(done)
-        info = StepInfo(self.t, actions, moved, self._events.copy(), self._wait.copy(), completed, self.goals.copy())
-        self._account(info)
+            self.episode.completed += int(nc)
+        info = StepInfo(self.t, actions, moved, events, wait, completed, self.goals.copy())
         self.t += 1
         return info
 
-    def _account(self, info: StepInfo) -> None:
-        ep = self.episode
-        ep.completed += int(info.completed.sum())
-        ev = info.events
-        for b, name in enumerate(EVENT_NAMES):
-            ep.event_counts[name] += int(np.count_nonzero(ev & (1 << b)))
-        wc = np.bincount(info.wait, minlength=len(WAIT_NAMES))
-        for k, name in enumerate(WAIT_NAMES[1:], start=1):
-            ep.wait_counts[name] += int(wc[k])
+    def _kernel_uniforms(self) -> np.ndarray:
+        """The (3, N) kernel uniforms of this step. Drawn ahead in blocks of steps: a block of B
+        steps is exactly the stream of B per-step draws of (3, N), so the trajectory is unchanged."""
+        if self._u_next >= self._u_block.shape[0]:
+            b = max(1, min(64, 16384 // max(1, 3 * self.n)))
+            self._u_block = self._rng_kernel.random((b, 3, self.n))
+            self._u_next = 0
+        u = self._u_block[self._u_next]
+        self._u_next += 1
+        return u
+
+    @property
+    def goal_dist(self) -> np.ndarray:
+        """(N, H*W) int32: each agent's distance field to its current goal (a copy)."""
+        p = self._pad
+        return self._goal_pad.reshape(self.n, p.hp, p.wp)[:, p.r:p.r + p.h, p.r:p.r + p.w].reshape(self.n, -1)
 
     @property
     def done(self) -> bool:
         return self.t >= self.config.steps
 
     def observe(self, agents: np.ndarray | None = None) -> Observation:
-        observe_kernel(self.pos, self.goals, self.goal_dist, self._obstacles, self.occ, self.config.fov,
-                       self._nbr, self._fov, self._mask, self._peer_count, self._peer_buf)
         g = self.grid
-        rc = np.stack([self.pos // g.width, self.pos % g.width], axis=1)
-        grc = np.stack([self.goals // g.width, self.goals % g.width], axis=1)
-        goal_vec = ((grc - rc) / max(g.height, g.width)).astype(np.float32)
-        coords = (rc / np.array([max(g.height - 1, 1), max(g.width - 1, 1)])).astype(np.float32)
-        ptr = np.zeros(self.n + 1, np.int64)
-        np.cumsum(self._peer_count, out=ptr[1:])
-        sel = np.arange(self._peer_buf.shape[1])[None, :] < self._peer_count[:, None]
-        peers = self._peer_buf[sel]
-        obs = Observation(self.t, np.arange(self.n, dtype=np.int64), self.pos.copy(), self.goals.copy(),
-                          self._fov.copy(), goal_vec, coords, self._mask.copy(), ptr, peers)
+        fov, mask, goal_vec, coords, ptr, peers, peer_pos, pos, goals = observe_all(
+            self.pos, self.goals, self._goal_pad, self._pad.obs, self._pad.occ, g.height, g.width,
+            self._fov_size, self._nbr)
+        obs = Observation(self.t, self._agent_ids.copy(), pos, goals, fov, goal_vec, coords, mask, ptr, peers,
+                          peer_pos)
         return obs if agents is None else obs.subset(agents)
 
     @property

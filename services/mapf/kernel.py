@@ -25,7 +25,7 @@ _SIDES = np.array([[0, 0], [3, 4], [3, 4], [1, 2], [1, 2]], dtype=np.int64)
 _BACK = np.array([0, 2, 1, 4, 3], dtype=np.int64)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, boundscheck=False)
 def kernel_step(pos, intents, goals, u_kernel, u_side, u_prio, nbr, eps_stay, eps_side, eps_back,
                 occ, scratch, new_pos, events, wait):
     """Advance every agent one step.
@@ -34,122 +34,176 @@ def kernel_step(pos, intents, goals, u_kernel, u_side, u_prio, nbr, eps_stay, ep
     nbr: (H*W, 5) neighbour table (-1 = wall/outside); occ: (H*W,) int64 occupancy
     (agent id or -1), updated in place; scratch: (H*W,) int64 of -1; outputs new_pos (N,), events (N,) uint8, wait (N,) uint8.
     """
+    # Written for speed with random intents: the sampling pass is select-based (few data-dependent
+    # branches) and the later passes walk a compacted list of the agents still moving, in id order,
+    # so outcomes are identical to a plain pass over all agents.
     n = pos.shape[0]
     tgt = np.empty(n, np.int64)
     moving = np.zeros(n, np.bool_)
+    movers = np.empty(n, np.int64)
+    t_side = eps_stay + eps_side
+    t_back = t_side + eps_back
+    m = 0
     for i in range(n):
-        events[i] = 0
-        wait[i] = 0
         a = intents[i]
-        if a == 0:
-            tgt[i] = pos[i]
-            wait[i] = 2 if pos[i] != goals[i] else 1  # WAIT_INTENT / WAIT_GOAL
-            continue
+        p = pos[i]
         u = u_kernel[i]
+        side = _SIDES[a, 1] if u_side[i] >= 0.5 else _SIDES[a, 0]
         r = a
+        if u < t_back:
+            r = _BACK[a]
+        if u < t_side:
+            r = side
         if u < eps_stay:
             r = 0
-        elif u < eps_stay + eps_side:
-            r = _SIDES[a, 1] if u_side[i] >= 0.5 else _SIDES[a, 0]
-        elif u < eps_stay + eps_side + eps_back:
-            r = _BACK[a]
-        if r != a:
-            events[i] |= 16  # EV_SLIP
+        if a == 0:
+            r = 0
+        c = nbr[p, r]
+        wall = c < 0
+        mv = (r != 0) & (not wall)
+        ev = np.uint8(16) if r != a else np.uint8(0)
+        if wall:
+            ev |= np.uint8(1)
+        events[i] = ev
+        wcode = 0
+        if wall:
+            wcode = 4
         if r == 0:
-            tgt[i] = pos[i]
-            wait[i] = 3  # WAIT_KERNEL
-            continue
-        c = nbr[pos[i], r]
-        if c < 0:
-            tgt[i] = pos[i]
-            events[i] |= 1  # EV_WALL
-            wait[i] = 4  # WAIT_WALL (bounce-to-stay)
-            continue
-        tgt[i] = c
-        moving[i] = True
+            wcode = 3
+        if a == 0:
+            wcode = 2 if p != goals[i] else 1
+        wait[i] = wcode
+        tgt[i] = c if mv else p
+        moving[i] = mv
+        movers[m] = i
+        m += mv
 
     # Edge swap: i -> cell of j while j -> cell of i. Both stay.
-    for i in range(n):
-        if moving[i]:
-            j = occ[tgt[i]]
-            if j >= 0 and j != i and moving[j] and tgt[j] == pos[i]:
-                events[i] |= 4
-                events[j] |= 4
-    for i in range(n):
-        if moving[i] and (events[i] & 4):
+    for q in range(m):
+        i = movers[q]
+        j = occ[tgt[i]]
+        if j >= 0 and j != i and moving[j] and tgt[j] == pos[i]:
+            events[i] |= 4
+            events[j] |= 4
+    k = 0
+    for q in range(m):
+        i = movers[q]
+        if events[i] & 4:
             moving[i] = False
             tgt[i] = pos[i]
-            wait[i] = 6  # WAIT_EDGE
+            wait[i] = 6
+        else:
+            movers[k] = i
+            k += 1
+    m = k
 
-    # Vertex conflicts: the contender with the smallest uniform priority wins (uniform winner).
-    # scratch is an (H*W,) array of -1 owned by the caller; only touched cells are reset.
-    for i in range(n):
-        if moving[i]:
-            c = tgt[i]
-            w = scratch[c]
-            if w < 0:
+    # Vertex conflicts: smallest uniform priority wins.
+    for q in range(m):
+        i = movers[q]
+        c = tgt[i]
+        w = scratch[c]
+        if w < 0:
+            scratch[c] = i
+        else:
+            events[i] |= 2
+            events[w] |= 2
+            if u_prio[i] < u_prio[w]:
                 scratch[c] = i
-            else:
-                events[i] |= 2
-                events[w] |= 2
-                if u_prio[i] < u_prio[w]:
-                    scratch[c] = i
-    for i in range(n):
-        if moving[i] and (events[i] & 2):
-            if scratch[tgt[i]] != i:
-                moving[i] = False
-                wait[i] = 5  # WAIT_VERTEX
-    for i in range(n):
-        if events[i] & 2 or moving[i]:
-            scratch[tgt[i]] = -1
-    for i in range(n):
-        if not moving[i]:
+    k = 0
+    for q in range(m):
+        i = movers[q]
+        c = tgt[i]
+        if scratch[c] != i:
+            moving[i] = False
+            wait[i] = 5
             tgt[i] = pos[i]
+        else:
+            movers[k] = i
+            k += 1
+    for q in range(k):  # every contested or claimed cell has its winner among the survivors
+        scratch[tgt[movers[q]]] = -1
+    m = k
 
-    # Blocked fixed point. After the vertex pass each cell has at most one incoming mover, so
-    # "i waits for the occupant of its target" is a functional graph of paths and cycles.
-    # state: 0 unknown, 1 moves, 2 stays, 3 on the current chain.
-    state = np.zeros(n, np.int8)
-    for i in range(n):
-        if not moving[i]:
-            state[i] = 2
+    # Blocked fixed point over the survivors (functional graph of paths and cycles).
+    state = np.full(n, 2, np.int8)
+    for q in range(m):
+        state[movers[q]] = 0
     chain = np.empty(n, np.int64)
-    for i in range(n):
+    for q in range(m):
+        i = movers[q]
         if state[i] != 0:
             continue
-        k = 0
+        kk = 0
         j = i
         outcome = 1
         while True:
-            if state[j] == 1 or state[j] == 2:
-                outcome = state[j]
+            s = state[j]
+            if s == 1 or s == 2:
+                outcome = s
                 break
-            if state[j] == 3:
-                outcome = 1  # a rotation cycle (length >= 3, swaps are gone) moves, and so does its tail
+            if s == 3:
+                outcome = 1
                 break
             state[j] = 3
-            chain[k] = j
-            k += 1
+            chain[kk] = j
+            kk += 1
             o = occ[tgt[j]]
             if o < 0:
                 outcome = 1
                 break
             j = o
-        for q in range(k):
-            state[chain[q]] = outcome
-    for i in range(n):
-        if moving[i] and state[i] == 2:
+        for z in range(kk):
+            state[chain[z]] = outcome
+    for q in range(m):
+        i = movers[q]
+        if state[i] == 2:
             moving[i] = False
             tgt[i] = pos[i]
             events[i] |= 8
-            wait[i] = 7  # WAIT_BLOCKED
-
-    for i in range(n):
-        if moving[i]:
+            wait[i] = 7
+        else:
             occ[pos[i]] = -1
     for i in range(n):
         new_pos[i] = tgt[i]
         occ[tgt[i]] = i
+
+
+@nb.njit(cache=True, nogil=True)
+def actions_valid(intents) -> bool:
+    for i in range(intents.shape[0]):
+        if intents[i] < 0 or intents[i] > 4:
+            return False
+    return True
+
+
+@nb.njit(cache=True, nogil=True)
+def step_all(pos, intents, goals, u, nbr, eps_stay, eps_side, eps_back, occ, scratch, counts):
+    """One environment step on fresh output arrays: :func:`kernel_step` plus the per-step
+    bookkeeping (moved / completed flags, event and wait counts), in one compiled call.
+
+    u: (3, N) uniforms (kernel, side, priority); counts: (len(EVENT_NAMES) + len(WAIT_NAMES),)
+    int64 running totals, updated in place (events first, then wait causes).
+    Returns (new_pos, moved, events, wait, completed, number completed).
+    """
+    n = pos.shape[0]
+    new_pos = np.empty(n, np.int64)
+    events = np.empty(n, np.uint8)
+    wait = np.empty(n, np.uint8)
+    kernel_step(pos, intents, goals, u[0], u[1], u[2], nbr, eps_stay, eps_side, eps_back, occ, scratch,
+                new_pos, events, wait)
+    moved = np.empty(n, np.bool_)
+    completed = np.empty(n, np.bool_)
+    nc = 0
+    for i in range(n):
+        moved[i] = new_pos[i] != pos[i]
+        c = new_pos[i] == goals[i]
+        completed[i] = c
+        nc += c
+        ev = events[i]
+        for b in range(5):
+            counts[b] += (ev >> b) & 1
+        counts[5 + wait[i]] += 1
+    return new_pos, moved, events, wait, completed, nc
 
 
 def kernel_outcome_probs(eps_stay: float, eps_side: float, eps_back: float) -> dict[str, float]:

@@ -1,0 +1,276 @@
+"""UL and DL wire messages: the exact bytes service mode sends, and what the FBL model charges for.
+
+Both are msgpack arrays whose NumPy payloads travel as raw little-endian bytes. Every scalar
+header is packed into a fixed-width binary field, so a message's size depends only on its
+shape (peer count, hidden size, payload kind), never on the values: that is what lets
+:mod:`services.radio.messages` cache the bit count per peer count while still charging
+``8 * len(encode_...(...))`` exactly.
+
+UL (edge -> cloud), ``k = 1 + #FOV peers`` agents (the sender first)::
+
+    [VERSION, KIND_UL, header, ids, pos, hidden_q | nil, scales | nil]
+    header  <IH   t (uint32), d_h (uint16; 0 when no hidden state)          48 bit
+    ids     <u2   k agent ids (sender, then peers)                        16 bit / agent
+    pos     <u2   k x (row, col) grid positions                           32 bit / agent
+    hidden  i1    k x d_h hidden components, int8 (q = round(h / s))       8 bit / component
+    scales  <f4   k per-vector scales s = max|h| / 127 (float32)          32 bit / agent
+
+so with d_h = 128 an agent costs 16 + 32 + 1024 + 32 = 1104 bit plus a few bytes of msgpack
+framing (array / bin headers).
+
+DL (cloud -> edge), ``k = 1 + #FOV peers`` agents (the receiver first)::
+
+    [VERSION, KIND_DL, header, ids, payload, scales | nil]
+    header  <IHB  t (uint32), receiver id (uint16), payload kind (0 actions, 1 logits)  56 bit
+    ids     <u2   k agent ids                                             16 bit / agent
+    payload       actions: k uint8 (8 bit / agent); logits: k x 5 int8 (40 bit / agent)
+    scales  <f4   logits only: k per-row scales (32 bit / agent)
+
+Logits travel shifted so each row's maximum is 0 (softmax and argmax are invariant to a
+per-row shift, so override and residual use are unchanged), floored at -32 (``-inf`` masks
+and ``-1e9`` one-hot fillers map there), and int8-quantized per row like hidden states
+(NaN and +inf are refused). Ids must fit uint16 and positions uint16; ``t`` must fit uint32.
+Decoding malformed bytes, a wrong kind or a wrong version raises :class:`WireError`.
+"""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+import msgpack
+import numpy as np
+
+VERSION = 1
+KIND_UL = 1
+KIND_DL = 2
+PAYLOAD_ACTIONS = 0
+PAYLOAD_LOGITS = 1
+N_ACTIONS = 5
+
+_UL_HDR = struct.Struct("<IH")
+_DL_HDR = struct.Struct("<IHB")
+_U16_MAX = 0xFFFF
+_U32_MAX = 0xFFFFFFFF
+
+
+class WireError(ValueError):
+    """A message that cannot be encoded or decoded (malformed, wrong version, out of range)."""
+
+
+@dataclass
+class UlPacket:
+    t: int
+    sender_id: int
+    sender_pos: np.ndarray  # (2,) int64 row, col
+    peer_ids: np.ndarray  # (k-1,) int64
+    peer_pos: np.ndarray  # (k-1, 2) int64
+    hidden: np.ndarray | None  # (k, d_h) float32 dequantized (sender first), or None
+
+    @property
+    def ids(self) -> np.ndarray:
+        return np.concatenate([[self.sender_id], self.peer_ids]).astype(np.int64)
+
+
+@dataclass
+class DlPacket:
+    t: int
+    receiver_id: int
+    agent_ids: np.ndarray  # (k,) int64
+    logits: np.ndarray | None  # (k, 5) float32 dequantized, when the payload is logits
+    actions: np.ndarray | None  # (k,) int64, when the payload is actions
+
+
+def _check_uint(name: str, v: int, hi: int) -> int:
+    try:
+        iv = int(v)
+    except (TypeError, ValueError):
+        raise WireError(f"{name}: must be an integer, got {v!r}") from None
+    if iv != v or not 0 <= iv <= hi:
+        raise WireError(f"{name}: must be an integer in [0, {hi}], got {v!r}")
+    return iv
+
+
+def _u16_array(name: str, a, shape_tail: tuple = ()) -> np.ndarray:
+    arr = np.asarray(a)
+    if arr.size == 0:
+        return np.zeros((0,) + shape_tail, dtype="<u2")
+    if not np.issubdtype(arr.dtype, np.integer):
+        if not np.all(np.isfinite(arr)) or not np.all(arr == np.round(arr)):
+            raise WireError(f"{name}: must be integers")
+    if arr.min() < 0 or arr.max() > _U16_MAX:
+        raise WireError(f"{name}: values must be in [0, {_U16_MAX}]")
+    return arr.astype("<u2")
+
+
+def quantize_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """int8 quantization with one float32 scale per row: ``q = round(x / s)``, ``s = max|x| / 127``
+    over the finite entries (``s = 1`` for an all-zero row); +/-inf saturate to +/-127."""
+    x = np.asarray(x, dtype=np.float32)
+    if np.isnan(x).any():
+        raise WireError("payload: NaN cannot be encoded")
+    fin = np.where(np.isfinite(x), np.abs(x), 0.0)
+    amax = fin.max(axis=1) if x.shape[1] else np.zeros(x.shape[0], np.float32)
+    scale = np.where(amax > 0, amax / 127.0, 1.0).astype(np.float32)
+    scale = np.maximum(scale, np.finfo(np.float32).tiny)  # denormal rows: never a zero scale
+    with np.errstate(invalid="ignore", over="ignore"):
+        q = np.clip(np.rint(x / scale[:, None]), -127, 127).astype(np.int8)
+    return q, scale
+
+
+LOGIT_FLOOR = 32.0
+
+
+def quantize_logits(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Logits are softmax-invariant to a per-row shift, so a row is sent as ``x - max(x)``
+    floored at ``-LOGIT_FLOOR`` (``-inf`` masks and ``-1e9`` one-hot fillers become the floor,
+    probability ~1e-14), then int8-quantized with one float32 scale per row."""
+    x = np.asarray(x, dtype=np.float32)
+    if np.isnan(x).any():
+        raise WireError("logits: NaN cannot be encoded")
+    fin = np.isfinite(x)
+    if np.any(x == np.inf):
+        raise WireError("logits: +inf cannot be encoded")
+    top = np.where(fin, x, -np.inf).max(axis=1, keepdims=True) if x.shape[1] else np.zeros((x.shape[0], 1))
+    top = np.where(np.isfinite(top), top, 0.0)
+    with np.errstate(invalid="ignore", over="ignore"):
+        y = np.maximum(np.where(fin, x - top, -LOGIT_FLOOR), -LOGIT_FLOOR).astype(np.float32)
+    return quantize_rows(y)
+
+
+def dequantize_rows(q: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """``q * s`` per row; a scale no encoder produces (not finite and > 0, or overflowing) is a
+    malformed message."""
+    s = scale.astype(np.float32)
+    if not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise WireError("wire: bad quantization scale")
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = (q.astype(np.float32) * s[:, None]).astype(np.float32)
+    if not np.all(np.isfinite(out)):
+        raise WireError("wire: bad quantization scale")
+    return out
+
+
+def encode_ul(t: int, sender_id: int, sender_pos, peer_ids, peer_pos, hidden=None) -> bytes:
+    """One UL packet. ``sender_pos``: (row, col); ``peer_ids``: (k-1,); ``peer_pos``: (k-1, 2);
+    ``hidden``: (k, d_h) float32 (sender first) or None."""
+    t = _check_uint("t", t, _U32_MAX)
+    ids = _u16_array("peer_ids", np.concatenate([[_check_uint("sender_id", sender_id, _U16_MAX)],
+                                                  np.asarray(peer_ids, dtype=np.int64).ravel()]))
+    k = ids.shape[0]
+    sp = np.asarray(sender_pos).reshape(-1)
+    if sp.shape != (2,):
+        raise WireError("sender_pos: must be (row, col)")
+    pp = np.asarray(peer_pos).reshape(-1, 2) if np.asarray(peer_pos).size else np.zeros((0, 2), np.int64)
+    if pp.shape[0] != k - 1:
+        raise WireError(f"peer_pos: {pp.shape[0]} positions for {k - 1} peers")
+    pos = _u16_array("positions", np.concatenate([sp[None, :], pp], axis=0), (2,))
+    if hidden is None:
+        d_h, qb, sb = 0, None, None
+    else:
+        h = np.asarray(hidden, dtype=np.float32)
+        if h.ndim != 2 or h.shape[0] != k:
+            raise WireError(f"hidden: must be ({k}, d_h) for {k} agents, got {h.shape}")
+        d_h = _check_uint("hidden d_h", h.shape[1], _U16_MAX)
+        q, s = quantize_rows(h)
+        qb, sb = q.tobytes(), s.astype("<f4").tobytes()
+    hdr = _UL_HDR.pack(t, d_h)
+    return msgpack.packb([VERSION, KIND_UL, hdr, ids.tobytes(), pos.tobytes(), qb, sb], use_bin_type=True)
+
+
+def encode_dl(t: int, receiver_id: int, agent_ids, logits=None, actions=None) -> bytes:
+    """One DL packet for ``receiver_id`` covering ``agent_ids`` (the receiver and its FOV peers):
+    either ``logits`` (k, 5) float32 (residual or override logits) or ``actions`` (k,) ints.
+    A 2-D array passed as ``logits`` and a 1-D integer array as ``actions`` are both accepted
+    positionally (``encode_dl(t, r, ids, x)`` dispatches on ``x.ndim``)."""
+    t = _check_uint("t", t, _U32_MAX)
+    rid = _check_uint("receiver_id", receiver_id, _U16_MAX)
+    ids = _u16_array("agent_ids", np.asarray(agent_ids, dtype=np.int64).ravel())
+    k = ids.shape[0]
+    if logits is not None and actions is None and np.asarray(logits).ndim == 1:
+        logits, actions = None, logits
+    if (logits is None) == (actions is None):
+        raise WireError("payload: give exactly one of logits or actions")
+    if logits is not None:
+        lg = np.asarray(logits, dtype=np.float32)
+        if lg.shape != (k, N_ACTIONS):
+            raise WireError(f"logits: must be ({k}, {N_ACTIONS}), got {lg.shape}")
+        q, s = quantize_logits(lg)
+        kind, payload, sb = PAYLOAD_LOGITS, q.tobytes(), s.astype("<f4").tobytes()
+    else:
+        ac = np.asarray(actions)
+        if ac.shape != (k,):
+            raise WireError(f"actions: must be ({k},), got {ac.shape}")
+        if k and (not np.issubdtype(ac.dtype, np.integer) or ac.min() < 0 or ac.max() >= N_ACTIONS):
+            raise WireError(f"actions: must be integers in [0, {N_ACTIONS - 1}]")
+        kind, payload, sb = PAYLOAD_ACTIONS, ac.astype(np.uint8).tobytes(), None
+    hdr = _DL_HDR.pack(t, rid, kind)
+    return msgpack.packb([VERSION, KIND_DL, hdr, ids.tobytes(), payload, sb], use_bin_type=True)
+
+
+def _unpack(data: bytes, kind: int, n_fields: int) -> list:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise WireError(f"wire: expected bytes, got {type(data).__name__}")
+    try:
+        msg = msgpack.unpackb(bytes(data), raw=False, use_list=True, strict_map_key=True)
+    except Exception as e:  # msgpack raises several unrelated exception types on garbage
+        raise WireError(f"wire: malformed message ({type(e).__name__})") from None
+    if not isinstance(msg, list) or len(msg) < 2:
+        raise WireError("wire: malformed message (not a packet array)")
+    if msg[0] != VERSION or isinstance(msg[0], bool):
+        raise WireError(f"wire: version {msg[0]!r}, expected {VERSION}")
+    if msg[1] != kind or isinstance(msg[1], bool):
+        raise WireError(f"wire: message kind {msg[1]!r}, expected {kind}")
+    if len(msg) != n_fields:
+        raise WireError(f"wire: malformed message ({len(msg)} fields, expected {n_fields})")
+    return msg
+
+
+def _bin(name: str, v, size: int | None = None) -> bytes:
+    if not isinstance(v, bytes):
+        raise WireError(f"wire: field {name} must be bytes")
+    if size is not None and len(v) != size:
+        raise WireError(f"wire: field {name} has {len(v)} bytes, expected {size}")
+    return v
+
+
+def decode_ul(data: bytes) -> UlPacket:
+    msg = _unpack(data, KIND_UL, 7)
+    hdr = _bin("header", msg[2], _UL_HDR.size)
+    t, d_h = _UL_HDR.unpack(hdr)
+    ids_b = _bin("ids", msg[3])
+    if len(ids_b) % 2 or len(ids_b) == 0:
+        raise WireError("wire: field ids has a bad length")
+    k = len(ids_b) // 2
+    ids = np.frombuffer(ids_b, dtype="<u2").astype(np.int64)
+    pos = np.frombuffer(_bin("pos", msg[4], 4 * k), dtype="<u2").astype(np.int64).reshape(k, 2)
+    if d_h == 0:
+        if msg[5] is not None or msg[6] is not None:
+            raise WireError("wire: hidden payload present with d_h = 0")
+        hidden = None
+    else:
+        q = np.frombuffer(_bin("hidden", msg[5], k * d_h), dtype=np.int8).reshape(k, d_h)
+        s = np.frombuffer(_bin("scales", msg[6], 4 * k), dtype="<f4")
+        hidden = dequantize_rows(q, s)
+    return UlPacket(int(t), int(ids[0]), pos[0].copy(), ids[1:].copy(), pos[1:].copy(), hidden)
+
+
+def decode_dl(data: bytes) -> DlPacket:
+    msg = _unpack(data, KIND_DL, 6)
+    t, rid, kind = _DL_HDR.unpack(_bin("header", msg[2], _DL_HDR.size))
+    ids_b = _bin("ids", msg[3])
+    if len(ids_b) % 2:
+        raise WireError("wire: field ids has a bad length")
+    k = len(ids_b) // 2
+    ids = np.frombuffer(ids_b, dtype="<u2").astype(np.int64)
+    if kind == PAYLOAD_LOGITS:
+        q = np.frombuffer(_bin("payload", msg[4], k * N_ACTIONS), dtype=np.int8).reshape(k, N_ACTIONS)
+        s = np.frombuffer(_bin("scales", msg[5], 4 * k), dtype="<f4")
+        return DlPacket(int(t), int(rid), ids, dequantize_rows(q, s), None)
+    if kind == PAYLOAD_ACTIONS:
+        a = np.frombuffer(_bin("payload", msg[4], k), dtype=np.uint8).astype(np.int64)
+        if msg[5] is not None:
+            raise WireError("wire: scales present in an actions payload")
+        if k and a.max() >= N_ACTIONS:
+            raise WireError("wire: action out of range")
+        return DlPacket(int(t), int(rid), ids, None, a)
+    raise WireError(f"wire: unknown DL payload kind {kind}")

@@ -1,0 +1,190 @@
+"""``cdc bench api``: control-plane read latency under load while an experiment runs.
+
+1,000 ``GET /experiments/{id}`` from 50 concurrent keep-alive clients on loopback while a
+service-mode experiment runs (batch mode where service mode is not installed). Pass when
+p99 <= 50 ms, no errors, and the experiment's deadline-miss rate is no worse than in the same
+experiment without the load (service mode; 1 percentage point of slack for noise). In batch mode
+there are no deadlines; the bench reports the step time before and during the load instead
+(informational: batch results do not depend on timing).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+
+P99_LIMIT_MS = 50.0
+MISS_SLACK = 0.01
+
+
+def add_bench_api(bench_subparsers) -> argparse.ArgumentParser:
+    p = bench_subparsers.add_parser("api", help="REST read latency at 50 concurrent clients while an experiment runs")
+    p.add_argument("--url", default=None, help="use this running control plane (default: start one in a temp dir)")
+    p.add_argument("--token", default=None, help="API token of that control plane")
+    p.add_argument("--maps-dir", default=None)
+    p.add_argument("--requests", type=int, default=1000)
+    p.add_argument("--concurrency", type=int, default=50)
+    p.add_argument("--mode", choices=["auto", "service", "batch"], default="auto",
+                   help="experiment mode (auto: service if installed, else batch)")
+    p.add_argument("--map", default="random-32-32-20")
+    p.add_argument("--agents", type=int, default=32)
+    p.add_argument("--steps", type=int, default=None,
+                   help="horizon (default: 100 in service mode; 200000 in batch mode, stopped after the load)")
+    p.add_argument("--tpkt", type=float, default=0.1)
+    p.add_argument("--controller", default="local-astar")
+    p.add_argument("--cold", action="store_true", help="open each client's connection inside the timed window")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench_api)
+    return p
+
+
+def _wait(srv_call, eid: str, pred, timeout: float, what: str) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        st, e = srv_call("GET", f"/experiments/{eid}")
+        if st == 200 and pred(e):
+            return e
+        time.sleep(0.1)
+    raise RuntimeError(f"bench api: experiment {eid} did not {what} within {timeout:.0f}s")
+
+
+def _miss_rate(summary: dict) -> float | None:
+    steps = summary.get("steps") or 0
+    if "deadline_misses" not in summary or not steps:
+        return None
+    return float(summary["deadline_misses"]) / steps
+
+
+def _step_ms(series: list[dict], t_from: int, t_to: int) -> dict | None:
+    import numpy as np
+
+    a = np.array([r["step_ms"] for r in series if "step_ms" in r and t_from <= r["t"] < t_to])
+    if a.size == 0:
+        return None
+    return {"n": int(a.size), "p50": round(float(np.percentile(a, 50)), 3), "p99": round(float(np.percentile(a, 99)), 3),
+            "mean": round(float(a.mean()), 3)}
+
+
+def run_bench(args) -> dict:
+    from services.control_plane.configs import service_mode_available
+    from services.control_plane.loadgen import run_load
+    from services.control_plane.serverproc import ServerProcess, http_json
+
+    mode = args.mode
+    if mode == "auto":
+        mode = "service" if service_mode_available() else "batch"
+    steps = args.steps or (100 if mode == "service" else 200_000)
+    cfg = {"map": args.map, "agents": args.agents, "steps": steps, "controller": args.controller, "mode": mode,
+           "seed": 0}
+    if mode == "service":
+        cfg["tpkt"] = args.tpkt
+
+    srv = None
+    tmp = None
+    if args.url:
+        base, token = args.url, args.token
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="cdc-bench-api-")
+        srv = ServerProcess(f"{tmp.name}/runs", maps_dir=args.maps_dir, token=args.token).start()
+        base, token = srv.url, args.token
+
+    def call(method, path, body=None):
+        return http_json(base, method, path, body, token)
+
+    out: dict = {"mode": mode, "config": cfg, "requests": args.requests, "concurrency": args.concurrency,
+                 "preconnect": not args.cold}
+    try:
+        baseline = None
+        if mode == "service":
+            st, e0 = call("POST", "/experiments", cfg)
+            if st != 201:
+                raise RuntimeError(f"bench api: submit failed ({st}): {e0}")
+            _wait(call, e0["id"], lambda e: e["status"] not in ("queued", "running"), steps * args.tpkt * 4 + 120,
+                  "finish")
+            _, m0 = call("GET", f"/experiments/{e0['id']}/metrics")
+            baseline = {"id": e0["id"], "status": m0["status"], "deadline_miss_rate": _miss_rate(m0),
+                        "deadline_misses": m0.get("deadline_misses"), "tnct": m0.get("tnct")}
+            out["baseline"] = baseline
+
+        st, e1 = call("POST", "/experiments", cfg)
+        if st != 201:
+            raise RuntimeError(f"bench api: submit failed ({st}): {e1}")
+        eid = e1["id"]
+        warm = 5 if mode == "service" else 300
+        e = _wait(call, eid, lambda e: e["status"] == "running" and e["progress"]["t"] >= warm, 120, "start running")
+        t_start = e["progress"]["t"]
+        load = run_load(base, f"/experiments/{eid}", args.requests, args.concurrency, preconnect=not args.cold)
+        _, e = call("GET", f"/experiments/{eid}")
+        t_end = e["progress"]["t"]
+        out["load"] = load.summary()
+        out["ran_during_load"] = e["status"] == "running" and t_end > t_start
+        out["steps_during_load"] = [t_start, t_end]
+        if mode == "batch":
+            call("POST", f"/experiments/{eid}/stop")
+            _wait(call, eid, lambda e: e["status"] not in ("queued", "running"), 60, "stop")
+            _, m1 = call("GET", f"/experiments/{eid}/metrics")
+            series = m1["series"]
+            n = max(1, t_end - t_start)
+            out["step_ms_before_load"] = _step_ms(series, max(0, t_start - n), t_start)
+            out["step_ms_during_load"] = _step_ms(series, t_start, t_end)
+        else:
+            _wait(call, eid, lambda e: e["status"] not in ("queued", "running"), steps * args.tpkt * 4 + 120, "finish")
+            _, m1 = call("GET", f"/experiments/{eid}/metrics")
+            out["loaded"] = {"id": eid, "status": m1["status"], "deadline_miss_rate": _miss_rate(m1),
+                             "deadline_misses": m1.get("deadline_misses"), "tnct": m1.get("tnct")}
+        lat = out["load"]["latency_ms"]
+        checks = {"p99_le_50ms": lat["p99"] is not None and lat["p99"] <= P99_LIMIT_MS,
+                  "no_errors": out["load"]["errors"] == 0 and out["load"]["requests"] == args.requests,
+                  "experiment_ran_during_load": bool(out["ran_during_load"])}
+        if mode == "service":
+            b, l = baseline["deadline_miss_rate"], out["loaded"]["deadline_miss_rate"]
+            checks["deadline_misses_no_worse"] = (b is not None and l is not None and l <= b + MISS_SLACK)
+        out["checks"] = checks
+        out["pass"] = all(checks.values())
+        return out
+    finally:
+        if srv is not None:
+            srv.stop()
+        if tmp is not None:
+            tmp.cleanup()
+
+
+def format_report(r: dict) -> str:
+    lat = r["load"]["latency_ms"]
+    lines = [f"cdc bench api: {r['requests']} GET /experiments/{{id}} at {r['concurrency']} concurrent clients, "
+             f"{r['mode']}-mode experiment running",
+             f"  latency ms        p50 {lat['p50']}  p90 {lat['p90']}  p99 {lat['p99']}  max {lat['max']}  "
+             f"(limit p99 <= {P99_LIMIT_MS:g})",
+             f"  throughput        {r['load']['rps']} req/s  errors {r['load']['errors']}  statuses {r['load']['statuses']}",
+             f"  experiment        steps {r['steps_during_load'][0]}..{r['steps_during_load'][1]} during the load "
+             f"(ran during load: {r['ran_during_load']})"]
+    if r["mode"] == "service":
+        lines.append(f"  deadline misses   without load {r['baseline']['deadline_miss_rate']}  "
+                     f"with load {r['loaded']['deadline_miss_rate']}")
+    else:
+        lines.append(f"  step ms (batch)   before load {r.get('step_ms_before_load')}  during {r.get('step_ms_during_load')}"
+                     "  (batch mode has no deadlines)")
+    lines.append("  checks            " + "  ".join(f"{k} {'ok' if v else 'FAIL'}" for k, v in r["checks"].items()))
+    lines.append(f"  result            {'PASS' if r['pass'] else 'FAIL'}")
+    return "\n".join(lines)
+
+
+def cmd_bench_api(args) -> int:
+    r = run_bench(args)
+    print(json.dumps(r) if args.json else format_report(r))
+    return 0 if r["pass"] else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.cli.bench_api`` (the same as ``cdc bench api``)."""
+    ap = argparse.ArgumentParser(prog="cdc bench")
+    sub = ap.add_subparsers(dest="bench")
+    add_bench_api(sub)
+    args = ap.parse_args(["api", *(argv if argv is not None else sys.argv[1:])])
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

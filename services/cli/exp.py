@@ -1,0 +1,422 @@
+"""``cdc exp ...`` and ``cdc sweep ...``: the control plane's REST actions from the command line.
+
+They talk to a running ``cdc serve`` at ``--url`` (default ``$CDC_URL`` or http://127.0.0.1:8000),
+with ``--token`` / ``$CDC_API_TOKEN`` for control planes that require one.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import urllib.error
+import urllib.request
+
+from services.control_plane.settings import DEFAULT_PORT
+
+TERMINAL = ("completed", "failed", "stopped", "interrupted")
+
+
+class ApiError(ValueError):
+    """A 4xx/5xx answer; printed as one line, exit code 2."""
+
+
+class Client:
+    def __init__(self, url: str, token: str | None):
+        self.url = url.rstrip("/")
+        self.token = token
+
+    def call(self, method: str, path: str, body=None, raw: bool = False, timeout: float = 60.0):
+        data = None if body is None else json.dumps(body).encode()
+        req = urllib.request.Request(self.url + path, data=data, method=method)
+        if data is not None:
+            req.add_header("Content-Type", "application/json")
+        if self.token:
+            req.add_header("Authorization", f"Bearer {self.token}")
+        try:
+            with urllib.request.urlopen(req, timeout=timeout) as r:
+                payload = r.read()
+                if raw:
+                    return payload
+                return json.loads(payload) if payload else None
+        except urllib.error.HTTPError as e:
+            text = e.read().decode(errors="replace")
+            try:
+                detail = json.loads(text).get("detail", text)
+            except (json.JSONDecodeError, AttributeError):
+                detail = text or e.reason
+            raise ApiError(f"{detail} (HTTP {e.code})") from None
+        except urllib.error.URLError as e:
+            raise ApiError(f"cannot reach the control plane at {self.url} ({e.reason}); is `cdc serve` running?") \
+                from None
+
+    def stream(self, path: str):
+        """Yield (event, data) from a server-sent-events endpoint."""
+        req = urllib.request.Request(self.url + path, headers={"Accept": "text/event-stream"})
+        try:
+            resp = urllib.request.urlopen(req, timeout=600)
+        except urllib.error.HTTPError as e:
+            raise ApiError(f"{e.reason} (HTTP {e.code})") from None
+        except urllib.error.URLError as e:
+            raise ApiError(f"cannot reach the control plane at {self.url} ({e.reason})") from None
+        event, data = "message", []
+        with resp:
+            for raw in resp:
+                line = raw.decode().rstrip("\n")
+                if not line:
+                    if data:
+                        yield event, json.loads("\n".join(data))
+                    event, data = "message", []
+                elif line.startswith("event:"):
+                    event = line[6:].strip()
+                elif line.startswith("data:"):
+                    data.append(line[5:].strip())
+
+
+def _client(args) -> Client:
+    return Client(args.url, args.token or os.environ.get("CDC_API_TOKEN"))
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--url", default=os.environ.get("CDC_URL", f"http://127.0.0.1:{DEFAULT_PORT}"),
+                   help="control plane URL (default $CDC_URL or http://127.0.0.1:%d)" % DEFAULT_PORT)
+    p.add_argument("--token", default=None, help="API token (default $CDC_API_TOKEN)")
+    p.add_argument("--json", action="store_true", help="print the JSON answer")
+
+
+def _print_json(obj) -> None:
+    print(json.dumps(obj, indent=2))
+
+
+def _exp_line(e: dict) -> str:
+    c = e.get("config") or {}
+    p = e["progress"]
+    return (f"{e['id']:<15} {e['status']:<12} {p['t']:>6}/{p['steps']:<6} {e['tnct']:>6}  "
+            f"{str(c.get('map'))[:28]:<28} {c.get('agents', ''):>5}  {c.get('controller', '')!s:<13} "
+            f"{c.get('rch', '')!s:>5} {c.get('mode', '')}")
+
+
+_HEADER = f"{'id':<15} {'status':<12} {'progress':>13} {'TNCT':>6}  {'map':<28} {'N':>5}  {'controller':<13} " \
+          f"{'r_ch':>5} mode"
+
+
+def _run_config(args) -> dict:
+    from services.control_plane.models import SERVER_ONLY
+    from services.cli.run import config_from_args
+
+    if args.maps_dir:
+        raise ApiError("--maps-dir: the control plane has its own maps directory (cdc serve --maps-dir)")
+    if args.record:
+        raise ApiError("--record: the control plane records every run to <data-dir>/<id>/recording.mcap")
+    d = config_from_args(args).to_dict()
+    for k in SERVER_ONLY:
+        d.pop(k, None)
+    return d
+
+
+def _wait_exp(cl: Client, eid: str, quiet: bool) -> dict:
+    last = None
+    while True:
+        e = cl.call("GET", f"/experiments/{eid}")
+        if not quiet and (e["status"], e["progress"]["t"]) != last:
+            last = (e["status"], e["progress"]["t"])
+            print(f"\r{eid} {e['status']:<11} {e['progress']['t']}/{e['progress']['steps']}  TNCT {e['tnct']}",
+                  end="", file=sys.stderr, flush=True)
+        if e["status"] in TERMINAL:
+            if not quiet:
+                print(file=sys.stderr)
+            return e
+        time.sleep(0.5)
+
+
+# -- cdc exp ----------------------------------------------------------------------------------------
+def cmd_submit(args) -> int:
+    cl = _client(args)
+    e = cl.call("POST", "/experiments", _run_config(args))
+    if args.wait:
+        e = _wait_exp(cl, e["id"], args.json)
+    if args.json:
+        _print_json(e)
+    else:
+        print(e["id"] if not args.wait else _exp_line(e))
+    return 0 if not args.wait or e["status"] == "completed" else 1
+
+
+def cmd_list(args) -> int:
+    from urllib.parse import urlencode
+
+    q = {"limit": args.limit, "offset": args.offset}
+    if args.status:
+        q["status"] = args.status
+    if args.sweep:
+        q["sweep_id"] = args.sweep
+    d = _client(args).call("GET", "/experiments?" + urlencode(q))
+    if args.json:
+        _print_json(d)
+        return 0
+    print(_HEADER)
+    for e in d["items"]:
+        print(_exp_line(e))
+    print(f"({len(d['items'])} of {d['total']}, offset {d['offset']})")
+    return 0
+
+
+def cmd_show(args) -> int:
+    e = _client(args).call("GET", f"/experiments/{args.id}")
+    if args.json:
+        _print_json(e)
+        return 0
+    print(_HEADER)
+    print(_exp_line(e))
+    if e.get("error"):
+        print(f"error: {e['error']}")
+    print("config: " + json.dumps(e["config"]))
+    return 0
+
+
+def cmd_metrics(args) -> int:
+    m = _client(args).call("GET", f"/experiments/{args.id}/metrics")
+    if args.json:
+        _print_json(m)
+        return 0
+    from services.runner.summary import format_summary
+
+    if m.get("events"):
+        print(format_summary(m))
+    else:
+        print(f"TNCT {m['tnct']}  steps {m['steps']}  throughput {m['throughput']:.3f}  packets {m.get('packets')}")
+    print(f"  status            {m['status']}  ({len(m['series'])} per-step rows)")
+    return 0
+
+
+def cmd_stop(args) -> int:
+    d = _client(args).call("POST", f"/experiments/{args.id}/stop")
+    if args.wait and d["status"] == "running":
+        e = _wait_exp(_client(args), args.id, True)
+        d = {"id": args.id, "status": e["status"], "detail": "stopped"}
+    _print_json(d) if args.json else print(f"{d['id']}: {d['detail']}")
+    return 0
+
+
+def cmd_delete(args) -> int:
+    _client(args).call("DELETE", f"/experiments/{args.id}")
+    print(f"{args.id}: deleted")
+    return 0
+
+
+def cmd_recording(args) -> int:
+    data = _client(args).call("GET", f"/experiments/{args.id}/recording", raw=True, timeout=300)
+    out = args.output or f"{args.id}.mcap"
+    with open(out, "wb") as f:
+        f.write(data)
+    print(f"{out} ({len(data)} bytes)")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    data = _client(args).call("GET", f"/experiments/{args.id}/plot.png", raw=True)
+    out = args.output or f"{args.id}.png"
+    with open(out, "wb") as f:
+        f.write(data)
+    print(out)
+    return 0
+
+
+def cmd_watch(args) -> int:
+    status = None
+    for event, d in _client(args).stream(f"/experiments/{args.id}/stream"):
+        if event == "state":
+            status = d["status"]
+            f = d.get("frame") or {}
+            p = f.get("packets") or {}
+            conn = f.get("connected")
+            extra = f"  link {len(conn)}/{len(f.get('positions', []))}" if conn is not None else ""
+            pk = f"  packets {p.get('delivered', 0)}/{p.get('attempted', 0)}" if p else ""
+            print(f"{args.id} {status:<11} t {d['progress_t']}/{d['steps']}  TNCT {d['tnct']}{pk}{extra}", flush=True)
+        elif event == "end":
+            status = d["status"]
+            print(f"{args.id} {status}")
+            break
+    return 0 if status == "completed" else 1
+
+
+# -- cdc sweep --------------------------------------------------------------------------------------
+def _parse_grid(items: list[str]) -> dict:
+    grid: dict = {}
+    for item in items:
+        if "=" not in item:
+            raise ApiError(f"--grid: expected FIELD=V1,V2,..., got {item!r}")
+        k, v = item.split("=", 1)
+        k = k.strip().replace("-", "_")
+        vals = []
+        for s in v.split(","):
+            s = s.strip()
+            try:
+                vals.append(json.loads(s))
+            except json.JSONDecodeError:
+                vals.append(s)
+        grid[k] = vals
+    return grid
+
+
+def _sweep_line(s: dict) -> str:
+    c = s["counts"]
+    return f"{s['id']:<15} {s['status']:<12} {c.get('completed', 0):>4}/{s['n_experiments']:<4} {s.get('name') or ''}"
+
+
+def _print_sweep(s: dict) -> None:
+    print(f"sweep {s['id']}  {s['status']}  {s.get('name') or ''}  counts {s['counts']}")
+    axes = [a for a in s["axes"] if a != "seed"]
+    print("  ".join(f"{a:>18}" for a in axes) + f"  {'n':>5}  {'TNCT mean':>10}  95% CI")
+    for c in s["cells"]:
+        ci = f"[{c['ci95'][0]:.1f}, {c['ci95'][1]:.1f}]" if c["ci95"] else "-"
+        mean = f"{c['tnct_mean']:.2f}" if c["tnct_mean"] is not None else "-"
+        print("  ".join(f"{str(c['key'].get(a))[:18]:>18}" for a in axes) +
+              f"  {c['n']:>2}/{c['n_total']:<2}  {mean:>10}  {ci}")
+
+
+def cmd_sweep_submit(args) -> int:
+    if args.file:
+        with open(args.file) as f:
+            spec = json.load(f)
+    else:
+        grid = _parse_grid(args.grid)
+        if not grid:
+            raise ApiError("--grid: give at least one FIELD=V1,V2,... (or --file SPEC.json)")
+        base = {k: v for k, v in _run_config(args).items() if k not in grid}
+        spec = {"grid": grid, "base": base}
+    if args.name:
+        spec["name"] = args.name
+    cl = _client(args)
+    s = cl.call("POST", "/sweeps", spec)
+    if args.wait:
+        while s["status"] in ("queued", "running"):
+            time.sleep(1.0)
+            s = cl.call("GET", f"/sweeps/{s['id']}")
+            if not args.json:
+                print(f"\r{s['id']} {s['status']:<10} {s['counts'].get('completed', 0)}/{s['n_experiments']}",
+                      end="", file=sys.stderr, flush=True)
+        if not args.json:
+            print(file=sys.stderr)
+    if args.json:
+        _print_json(s)
+    elif args.wait:
+        _print_sweep(s)
+    else:
+        print(f"{s['id']} ({s['n_experiments']} experiments)")
+    return 0 if not args.wait or s["status"] == "completed" else 1
+
+
+def cmd_sweep_list(args) -> int:
+    d = _client(args).call("GET", f"/sweeps?limit={args.limit}&offset={args.offset}")
+    if args.json:
+        _print_json(d)
+        return 0
+    for s in d["items"]:
+        print(_sweep_line(s))
+    print(f"({len(d['items'])} of {d['total']})")
+    return 0
+
+
+def cmd_sweep_show(args) -> int:
+    s = _client(args).call("GET", f"/sweeps/{args.id}")
+    _print_json(s) if args.json else _print_sweep(s)
+    return 0
+
+
+def cmd_sweep_stop(args) -> int:
+    d = _client(args).call("POST", f"/sweeps/{args.id}/stop")
+    _print_json(d) if args.json else print(f"{args.id}: stopping {d['stopping']} experiments")
+    return 0
+
+
+def cmd_sweep_delete(args) -> int:
+    _client(args).call("DELETE", f"/sweeps/{args.id}")
+    print(f"{args.id}: deleted")
+    return 0
+
+
+def cmd_sweep_plot(args) -> int:
+    data = _client(args).call("GET", f"/sweeps/{args.id}/plot.png", raw=True)
+    out = args.output or f"{args.id}.png"
+    with open(out, "wb") as f:
+        f.write(data)
+    print(out)
+    return 0
+
+
+def register(sub) -> None:
+    from services.cli.run import add_run_flags
+
+    exp = sub.add_parser("exp", help="experiments on a running control plane (cdc serve)")
+    es = exp.add_subparsers(dest="exp_command", metavar="ACTION")
+    es.required = True
+
+    p = es.add_parser("submit", help="POST /experiments (the cdc run flags)")
+    add_run_flags(p)
+    _common(p)
+    p.add_argument("--wait", action="store_true", help="wait until it finishes")
+    p.set_defaults(func=cmd_submit)
+
+    p = es.add_parser("list", help="GET /experiments")
+    _common(p)
+    p.add_argument("--status", choices=["queued", "running", "completed", "failed", "stopped", "interrupted"])
+    p.add_argument("--sweep", default=None, help="only this sweep's experiments")
+    p.add_argument("--limit", type=int, default=50)
+    p.add_argument("--offset", type=int, default=0)
+    p.set_defaults(func=cmd_list)
+
+    for name, fn, hlp in (("show", cmd_show, "GET /experiments/ID"),
+                          ("metrics", cmd_metrics, "GET /experiments/ID/metrics"),
+                          ("delete", cmd_delete, "DELETE /experiments/ID"),
+                          ("watch", cmd_watch, "follow GET /experiments/ID/stream until the run ends")):
+        p = es.add_parser(name, help=hlp)
+        p.add_argument("id")
+        _common(p)
+        p.set_defaults(func=fn)
+
+    p = es.add_parser("stop", help="POST /experiments/ID/stop")
+    p.add_argument("id")
+    _common(p)
+    p.add_argument("--wait", action="store_true", help="wait until it has stopped")
+    p.set_defaults(func=cmd_stop)
+
+    for name, fn, hlp in (("recording", cmd_recording, "GET /experiments/ID/recording (MCAP)"),
+                          ("plot", cmd_plot, "GET /experiments/ID/plot.png")):
+        p = es.add_parser(name, help=hlp)
+        p.add_argument("id")
+        p.add_argument("-o", "--output", default=None)
+        _common(p)
+        p.set_defaults(func=fn)
+
+    sw = sub.add_parser("sweep", help="sweeps on a running control plane (cdc serve)")
+    ss = sw.add_subparsers(dest="sweep_command", metavar="ACTION")
+    ss.required = True
+    p = ss.add_parser("submit", help="POST /sweeps: --grid FIELD=V1,V2 ... over a base config (the cdc run flags)")
+    add_run_flags(p)
+    _common(p)
+    p.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...",
+                   help="a grid axis, e.g. --grid rch=0.25,0.5,1 --grid map=random-32-32-20,maze-32-32-2 (repeatable)")
+    p.add_argument("--file", default=None, help="a JSON sweep spec {\"grid\": {...}, \"base\": {...}} instead")
+    p.add_argument("--name", default=None)
+    p.add_argument("--wait", action="store_true", help="wait until every cell has finished")
+    p.set_defaults(func=cmd_sweep_submit)
+
+    p = ss.add_parser("list", help="GET /sweeps")
+    _common(p)
+    p.add_argument("--limit", type=int, default=50)
+    p.add_argument("--offset", type=int, default=0)
+    p.set_defaults(func=cmd_sweep_list)
+    for name, fn, hlp in (("show", cmd_sweep_show, "GET /sweeps/ID (mean TNCT and 95%% CI per cell)"),
+                          ("stop", cmd_sweep_stop, "POST /sweeps/ID/stop"),
+                          ("delete", cmd_sweep_delete, "DELETE /sweeps/ID")):
+        p = ss.add_parser(name, help=hlp)
+        p.add_argument("id")
+        _common(p)
+        p.set_defaults(func=fn)
+    p = ss.add_parser("plot", help="GET /sweeps/ID/plot.png")
+    p.add_argument("id")
+    p.add_argument("-o", "--output", default=None)
+    _common(p)
+    p.set_defaults(func=cmd_sweep_plot)

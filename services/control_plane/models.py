@@ -1,0 +1,161 @@
+"""Request and response models at the REST edge (pydantic 2, ``extra="forbid"``).
+
+The experiment config model is generated from :class:`services.runner.config.RunConfig`, so its
+field names are exactly the ``cdc run`` flag names (``--edge-processes`` -> ``edge_processes``);
+fields that name files on the server (``maps_dir``, ``record``) are not accepted over REST: the
+control plane sets them itself. Bounds here are the cheap, static checks; the rest (the map
+exists, the agents fit on it, ...) is :mod:`services.control_plane.configs`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from typing import Any, Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, create_model
+
+from services.runner.config import RunConfig
+
+# RunConfig fields the REST API does not take (server-side paths).
+SERVER_ONLY = ("maps_dir", "record")
+NAME_PATTERN = r"^[A-Za-z0-9_.\-]+$"
+
+MAX_SEED = 2**63 - 1
+
+# Static constraints per field (anything else gets its dataclass type and default).
+_CONSTRAINTS: dict[str, tuple[Any, dict]] = {
+    "map": (str, dict(min_length=1, max_length=256, description="a map name from the maps directory "
+                                                                   "(e.g. random-32-32-20) or a gen: spec "
+                                                                   "(e.g. gen:random:32x32:0.2:seed=1)")),
+    "agents": (int, dict(ge=1, le=100_000, description="number of agents N (at most the map's usable free cells)")),
+    "steps": (int, dict(ge=0, le=1_000_000, description="horizon H")),
+    "seed": (int, dict(ge=0, le=MAX_SEED)),
+    "controller": (str, dict(min_length=1, max_length=64)),
+    "mode": (Literal["batch", "service"], {}),
+    "scen": (Optional[str], dict(max_length=256, pattern=NAME_PATTERN,
+                                  description="a .scen file name in the maps directory")),
+    "fov": (int, dict(ge=1, le=63)),
+    "eps_stay": (float, dict(ge=0.0, le=1.0, allow_inf_nan=False)),
+    "eps_side": (float, dict(ge=0.0, le=1.0, allow_inf_nan=False)),
+    "eps_back": (float, dict(ge=0.0, le=1.0, allow_inf_nan=False)),
+    "scheduler": (str, dict(min_length=1, max_length=64)),
+    "rch": (float, dict(ge=0.0, le=1.0, allow_inf_nan=False, description="channel ratio r_ch = K_o / N")),
+    "channel": (Literal["fbl", "ideal"], {}),
+    "radio": (dict[str, Any], dict(max_length=64, description="radio parameter overrides by RadioConfig field name "
+                                                             "(docs/radio.md), e.g. {\"f0_ghz\": 3.5, \"ap\": [16, 16]}")),
+    "tau_ms": (float, dict(gt=0.0, le=60_000.0, allow_inf_nan=False)),
+    "tpkt": (float, dict(gt=0.0, le=60.0, allow_inf_nan=False)),
+    "lockstep": (bool, {}),
+    "edge_processes": (int, dict(ge=1, le=1024)),
+}
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+def _config_model() -> type[BaseModel]:
+    hints = typing.get_type_hints(RunConfig)
+    fields: dict[str, Any] = {}
+    for f in dataclasses.fields(RunConfig):
+        if f.name in SERVER_ONLY:
+            continue
+        typ, kw = _CONSTRAINTS.get(f.name, (hints[f.name], {}))
+        if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+            fields[f.name] = (typ, Field(default_factory=f.default_factory, **kw))
+        else:
+            fields[f.name] = (typ, Field(default=f.default, **kw))
+    return create_model("ExperimentConfig", __base__=_Strict, __doc__="One experiment's config (the cdc run flags).",
+                        **fields)
+
+
+ExperimentConfig = _config_model()
+CONFIG_FIELDS = tuple(ExperimentConfig.model_fields)
+
+Status = Literal["queued", "running", "completed", "failed", "stopped", "interrupted"]
+
+
+class ErrorItem(BaseModel):
+    field: str
+    message: str
+
+
+class ErrorOut(BaseModel):
+    detail: str = Field(description="one line; a validation error starts with the field name")
+    field: Optional[str] = None
+    errors: list[ErrorItem] = []
+
+
+class Progress(BaseModel):
+    t: int
+    steps: int
+    fraction: float
+
+
+class ExperimentOut(BaseModel):
+    id: str
+    status: Status
+    sweep_id: Optional[str] = None
+    cell: Optional[int] = None
+    created_at: float
+    started_at: Optional[float] = None
+    finished_at: Optional[float] = None
+    updated_at: Optional[float] = None
+    progress: Progress
+    tnct: int
+    stop_requested: bool
+    error: Optional[str] = None
+    pid: Optional[int] = None
+    config: dict[str, Any]
+
+
+class ExperimentList(BaseModel):
+    items: list[ExperimentOut]
+    total: int
+    limit: int
+    offset: int
+
+
+class SweepIn(_Strict):
+    name: Optional[str] = Field(default=None, max_length=200)
+    grid: dict[str, list[Any]] = Field(description="config field -> list of values; the cells are the cartesian "
+                                                   "product, e.g. {\"map\": [...], \"agents\": [16, 32], "
+                                                   "\"rch\": [0, 0.5, 1], \"controller\": [...], \"seed\": [0, 1]}")
+    base: dict[str, Any] = Field(default_factory=dict, description="config fields shared by every cell")
+
+
+class SweepCellOut(BaseModel):
+    key: dict[str, Any] = Field(description="this cell's values of the grid axes (seed excluded)")
+    params: dict[str, Any] = Field(description="map, agents, controller, rch, mode, steps of the cell")
+    n: int
+    n_total: int
+    tnct_mean: Optional[float] = None
+    tnct_std: Optional[float] = None
+    ci95: Optional[list[float]] = None
+    experiments: list[str]
+    statuses: dict[str, int]
+
+
+class SweepOut(BaseModel):
+    id: str
+    name: Optional[str] = None
+    status: str
+    created_at: float
+    n_experiments: int
+    counts: dict[str, int]
+    axes: list[str]
+    spec: dict[str, Any]
+    cells: list[SweepCellOut]
+
+
+class SweepList(BaseModel):
+    items: list[SweepOut]
+    total: int
+    limit: int
+    offset: int
+
+
+class StopOut(BaseModel):
+    id: str
+    status: str
+    detail: str

@@ -1,0 +1,272 @@
+// CDC-MAPF dashboard: plain JS, no build step. Talks to the same REST API as `cdc exp` / `cdc sweep`.
+"use strict";
+
+const $ = (sel) => document.querySelector(sel);
+const state = { offset: 0, limit: 20, selected: null, source: null, map: null, mapCanvas: null, series: [],
+                frames: 0, selectedSweep: null };
+const TERMINAL = new Set(["completed", "failed", "stopped", "interrupted"]);
+
+function token() { return localStorage.getItem("cdc_token") || ""; }
+
+async function api(method, path, body) {
+  const headers = {};
+  if (body !== undefined) headers["Content-Type"] = "application/json";
+  if (token()) headers["Authorization"] = "Bearer " + token();
+  const r = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  if (r.status === 401) $("#token-box").hidden = false;
+  let data = null;
+  const ct = r.headers.get("content-type") || "";
+  if (ct.includes("json")) data = await r.json();
+  if (!r.ok) {
+    const err = new Error((data && data.detail) || r.statusText);
+    err.status = r.status;
+    throw err;
+  }
+  return data;
+}
+
+function esc(s) {
+  return String(s ?? "").replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
+}
+
+// ---- the submit form ------------------------------------------------------------------------
+async function loadOptions() {
+  try {
+    const m = await api("GET", "/maps");
+    $("#maps-list").innerHTML = m.maps.map((n) => `<option value="${esc(n)}">`).join("");
+    const c = await api("GET", "/controllers");
+    $("#f-controller").innerHTML = c.controllers.map((x) => `<option>${esc(x.name)}</option>`).join("");
+    $("#f-mode").innerHTML = c.modes.map((x) => `<option>${esc(x)}</option>`).join("");
+    const h = await api("GET", "/health");
+    $("#health").textContent = `K=${h.max_parallel} · schema v${h.schema_version}` + (h.auth ? " · token required" : "");
+    if (h.auth && !token()) $("#token-box").hidden = false;
+  } catch (e) { console.warn(e); }
+}
+
+function formConfig() {
+  const f = $("#submit-form");
+  const num = (n) => Number(f.elements[n].value);
+  return { map: f.elements.map.value.trim(), agents: num("agents"), steps: num("steps"), seed: num("seed"),
+           controller: f.elements.controller.value, mode: f.elements.mode.value, rch: num("rch"),
+           tpkt: num("tpkt"), lockstep: f.elements.lockstep.checked };
+}
+
+async function onSubmit(ev) {
+  ev.preventDefault();
+  const msg = $("#submit-msg");
+  msg.className = "msg"; msg.textContent = "submitting…";
+  try {
+    const e = await api("POST", "/experiments", formConfig());
+    msg.className = "msg ok"; msg.textContent = `submitted ${e.id}`;
+    await refreshExperiments();
+    select(e.id);
+  } catch (e) {
+    msg.className = "msg err"; msg.textContent = e.message;
+  }
+}
+
+// ---- lists -----------------------------------------------------------------------------------
+function statusTag(s) { return `<span class="status ${esc(s)}">${esc(s)}</span>`; }
+
+async function refreshExperiments() {
+  const st = $("#filter-status").value;
+  const q = new URLSearchParams({ limit: state.limit, offset: state.offset });
+  if (st) q.set("status", st);
+  let data;
+  try { data = await api("GET", "/experiments?" + q); } catch (e) { return; }
+  $("#exp-total").textContent = `(${data.total})`;
+  const last = Math.min(data.offset + data.items.length, data.total);
+  $("#page").textContent = data.total ? `${data.offset + 1}–${last} of ${data.total}` : "none";
+  const rows = data.items.map((e) => {
+    const c = e.config || {};
+    const pct = Math.round(100 * (e.progress.fraction || 0));
+    const canStop = !TERMINAL.has(e.status);
+    return `<tr data-id="${esc(e.id)}" class="${e.id === state.selected ? "selected" : ""}">
+      <td>${esc(e.id)}${e.sweep_id ? ` <span class="muted">${esc(e.sweep_id)}</span>` : ""}</td>
+      <td>${statusTag(e.status)}</td>
+      <td><span class="bar"><i style="width:${pct}%"></i></span> ${e.progress.t}/${e.progress.steps}</td>
+      <td>${e.tnct}</td><td>${esc(c.map)}</td><td>${esc(c.agents)}</td><td>${esc(c.controller)}</td>
+      <td>${esc(c.rch)}</td>
+      <td>${canStop ? `<button data-act="stop">stop</button>` : `<button data-act="delete">delete</button>`}</td></tr>`;
+  });
+  $("#experiments tbody").innerHTML = rows.join("");
+}
+
+async function refreshSweeps() {
+  let data;
+  try { data = await api("GET", "/sweeps?limit=20"); } catch (e) { return; }
+  $("#sweeps tbody").innerHTML = data.items.map((s) => {
+    const done = (s.counts.completed || 0);
+    return `<tr data-sweep="${esc(s.id)}" class="${s.id === state.selectedSweep ? "selected" : ""}">
+      <td>${esc(s.id)}</td><td>${esc(s.name || "")}</td><td>${statusTag(s.status)}</td>
+      <td>${done}/${s.n_experiments}</td><td><a href="/sweeps/${esc(s.id)}/plot.png" target="_blank">plot</a></td></tr>`;
+  }).join("");
+  if (state.selectedSweep) showSweep(state.selectedSweep, false);
+}
+
+async function onTableClick(ev) {
+  const tr = ev.target.closest("tr[data-id]");
+  if (!tr) return;
+  const id = tr.dataset.id;
+  const act = ev.target.dataset && ev.target.dataset.act;
+  try {
+    if (act === "stop") { await api("POST", `/experiments/${id}/stop`); }
+    else if (act === "delete") { await api("DELETE", `/experiments/${id}`); if (state.selected === id) state.selected = null; }
+    else { select(id); }
+  } catch (e) { alert(e.message); }
+  refreshExperiments();
+}
+
+// ---- sweeps ----------------------------------------------------------------------------------
+let lastSweepKey = "";
+async function showSweep(id, force = true) {
+  state.selectedSweep = id;
+  let s;
+  try { s = await api("GET", `/sweeps/${id}`); } catch (e) { return; }
+  $("#sweep-card").hidden = false;
+  $("#sweep-id").textContent = `${id} · ${s.status}`;
+  const key = JSON.stringify(s.counts);
+  if (force || key !== lastSweepKey) {
+    $("#sweep-plot").src = `/sweeps/${id}/plot.png?ts=${Date.now()}`;
+    lastSweepKey = key;
+  }
+  const axes = s.axes.filter((a) => a !== "seed");
+  $("#sweep-cells thead").innerHTML = "<tr>" + axes.map((a) => `<th>${esc(a)}</th>`).join("") +
+    "<th>n</th><th>TNCT mean</th><th>95% CI</th></tr>";
+  $("#sweep-cells tbody").innerHTML = s.cells.map((c) => "<tr>" + axes.map((a) => `<td>${esc(c.key[a])}</td>`).join("") +
+    `<td>${c.n}/${c.n_total}</td><td>${c.tnct_mean == null ? "-" : c.tnct_mean.toFixed(1)}</td>` +
+    `<td>${c.ci95 ? c.ci95.map((v) => v.toFixed(1)).join(" – ") : "-"}</td></tr>`).join("");
+}
+
+// ---- the live view ---------------------------------------------------------------------------
+function select(id) {
+  if (state.source) { state.source.close(); state.source = null; }
+  state.selected = id; state.series = []; state.map = null; state.mapCanvas = null;
+  $("#live-id").textContent = id;
+  $("#result").hidden = true;
+  const canvas = $("#grid");
+  canvas.dataset.t = "-1";
+  document.querySelectorAll("#experiments tbody tr").forEach((tr) => tr.classList.toggle("selected", tr.dataset.id === id));
+  const src = new EventSource(`/experiments/${id}/stream`);
+  state.source = src;
+  src.addEventListener("init", (ev) => {
+    const d = JSON.parse(ev.data);
+    setMap(d.map);
+    $("#live-status").textContent = d.status;
+  });
+  src.addEventListener("state", (ev) => onState(JSON.parse(ev.data)));
+  src.addEventListener("end", (ev) => {
+    const d = JSON.parse(ev.data);
+    src.close();
+    if (state.source === src) state.source = null;
+    $("#live-status").textContent = d.status;
+    showResult(id);
+    refreshExperiments();
+  });
+  src.onerror = () => { /* EventSource reconnects by itself while the run is live */ };
+}
+
+function setMap(m) {
+  state.map = m;
+  const canvas = $("#grid");
+  const cell = Math.max(1, Math.floor(Math.min(560 / m.width, 560 / m.height)));
+  state.cell = cell;
+  canvas.width = m.width * cell; canvas.height = m.height * cell;
+  const off = document.createElement("canvas");
+  off.width = canvas.width; off.height = canvas.height;
+  const g = off.getContext("2d");
+  g.fillStyle = "#fafafa"; g.fillRect(0, 0, off.width, off.height);
+  g.fillStyle = "#374151";
+  m.rows.forEach((row, r) => {
+    for (let c = 0; c < row.length; c++) if (row[c] === "@") g.fillRect(c * cell, r * cell, cell, cell);
+  });
+  state.mapCanvas = off;
+  canvas.getContext("2d").drawImage(off, 0, 0);
+}
+
+function onState(d) {
+  $("#live-status").textContent = d.status;
+  $("#live-t").textContent = `${d.progress_t}/${d.steps}`;
+  $("#live-tnct").textContent = d.tnct;
+  if (d.series && d.series.length) state.series.push(...d.series);
+  const f = d.frame;
+  if (f) {
+    const p = f.packets || {};
+    $("#live-packets").textContent = p.attempted !== undefined
+      ? `${p.delivered || 0}/${p.attempted || 0} delivered, ${p.lost_fbl || 0} FBL, ${p.lost_deadline || 0} late` : "none";
+    $("#live-connected").textContent = f.connected ? `${f.connected.length}/${f.positions.length}` : "n/a";
+    drawFrame(f);
+  }
+  drawChart();
+}
+
+function drawFrame(f) {
+  const canvas = $("#grid");
+  if (!state.mapCanvas) return;
+  const g = canvas.getContext("2d");
+  const cell = state.cell;
+  g.drawImage(state.mapCanvas, 0, 0);
+  const conn = f.connected ? new Set(f.connected) : null;
+  g.lineWidth = Math.max(1, cell / 6);
+  g.strokeStyle = "#16a34a";
+  for (const [r, c] of f.goals) g.strokeRect(c * cell + cell * 0.2, r * cell + cell * 0.2, cell * 0.6, cell * 0.6);
+  f.positions.forEach(([r, c], i) => {
+    g.fillStyle = conn === null ? "#6b7280" : (conn.has(i) ? "#2563eb" : "#f97316");
+    g.beginPath();
+    g.arc(c * cell + cell / 2, r * cell + cell / 2, Math.max(1, cell * 0.42), 0, 2 * Math.PI);
+    g.fill();
+  });
+  state.frames += 1;
+  canvas.dataset.t = String(f.t);
+  canvas.dataset.frames = String(state.frames);
+}
+
+function drawChart() {
+  const canvas = $("#tnct-chart");
+  const g = canvas.getContext("2d");
+  const W = canvas.width, H = canvas.height, pad = 28;
+  g.clearRect(0, 0, W, H);
+  const s = state.series;
+  g.fillStyle = "#6b7280"; g.font = "11px sans-serif";
+  g.fillText("TNCT", 4, 12);
+  if (!s.length) return;
+  const tmax = Math.max(1, s[s.length - 1].t + 1), ymax = Math.max(1, s[s.length - 1].tnct);
+  g.strokeStyle = "#ddd"; g.beginPath(); g.moveTo(pad, H - pad / 2); g.lineTo(W - 4, H - pad / 2); g.stroke();
+  g.strokeStyle = "#2563eb"; g.lineWidth = 1.5; g.beginPath();
+  s.forEach((r, i) => {
+    const x = pad + (W - pad - 6) * (r.t + 1) / tmax, y = (H - pad / 2) - (H - pad) * r.tnct / ymax;
+    if (i === 0) g.moveTo(x, y); else g.lineTo(x, y);
+  });
+  g.stroke();
+  g.fillStyle = "#374151"; g.fillText(String(ymax), 4, 26); g.fillText(`t=${tmax}`, W - 50, H - 2);
+}
+
+function showResult(id) {
+  $("#result").hidden = false;
+  $("#result-plot").src = `/experiments/${id}/plot.png?ts=${Date.now()}`;
+  $("#metrics-link").href = `/experiments/${id}/metrics`;
+  $("#recording-link").href = `/experiments/${id}/recording`;
+}
+
+// ---- wiring ----------------------------------------------------------------------------------
+function init() {
+  $("#submit-form").addEventListener("submit", onSubmit);
+  $("#experiments").addEventListener("click", onTableClick);
+  $("#sweeps").addEventListener("click", (ev) => {
+    const tr = ev.target.closest("tr[data-sweep]");
+    if (tr && ev.target.tagName !== "A") { showSweep(tr.dataset.sweep); refreshSweeps(); }
+  });
+  $("#filter-status").addEventListener("change", () => { state.offset = 0; refreshExperiments(); });
+  $("#prev-page").addEventListener("click", () => { state.offset = Math.max(0, state.offset - state.limit); refreshExperiments(); });
+  $("#next-page").addEventListener("click", () => { state.offset += state.limit; refreshExperiments(); });
+  $("#token-save").addEventListener("click", () => { localStorage.setItem("cdc_token", $("#token").value); $("#token-box").hidden = true; });
+  const h = new URLSearchParams(location.hash.slice(1));
+  if (h.get("token")) { localStorage.setItem("cdc_token", h.get("token")); history.replaceState(null, "", location.pathname); }
+  loadOptions();
+  refreshExperiments();
+  refreshSweeps();
+  setInterval(refreshExperiments, 1500);
+  setInterval(refreshSweeps, 3000);
+}
+
+document.addEventListener("DOMContentLoaded", init);

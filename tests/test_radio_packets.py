@@ -1,0 +1,155 @@
+"""UL/DL wire messages and the bit counts the FBL model charges."""
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from services.bus import packets
+from services.bus.packets import WireError, decode_dl, decode_ul, encode_dl, encode_ul
+from services.radio.messages import dl_bits, dl_bits_table, ul_bits, ul_bits_table
+
+
+def _ul(rng, k_peers: int, d_h: int | None = 128, t: int = 5):
+    ids = rng.choice(60000, size=k_peers + 1, replace=False)
+    pos = rng.integers(0, 1024, size=(k_peers + 1, 2))
+    hidden = None if d_h is None else rng.normal(0, 3, size=(k_peers + 1, d_h)).astype(np.float32)
+    return dict(t=t, sender_id=int(ids[0]), sender_pos=pos[0], peer_ids=ids[1:], peer_pos=pos[1:], hidden=hidden)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), k=st.integers(0, 48), t=st.integers(0, 2**32 - 1),
+       d_h=st.sampled_from([None, 1, 16, 128]))
+def test_ul_roundtrip_and_size(seed, k, t, d_h):
+    rng = np.random.default_rng(seed)
+    m = _ul(rng, k, d_h, t)
+    data = encode_ul(**m)
+    # the charged size is the real size, whatever the values
+    assert 8 * len(data) == ul_bits(k, d_h or 0)
+    p = decode_ul(data)
+    assert p.t == t and p.sender_id == m["sender_id"]
+    assert np.array_equal(p.sender_pos, m["sender_pos"]) and np.array_equal(p.peer_ids, m["peer_ids"])
+    assert np.array_equal(p.peer_pos, m["peer_pos"].reshape(-1, 2))
+    if d_h is None:
+        assert p.hidden is None
+    else:
+        h = m["hidden"]
+        step = np.abs(h).max(axis=1, keepdims=True) / 127
+        assert p.hidden.shape == h.shape and p.hidden.dtype == np.float32
+        assert np.all(np.abs(p.hidden - h) <= step * 0.5 + 1e-6)
+
+
+def test_ul_bit_widths_documented():
+    # 1256 bit alone; each peer adds 16 (id) + 32 (pos) + 8*128 (hidden) + 32 (scale) = 1104 bit + framing
+    assert ul_bits(0) == 1256
+    per_peer = np.diff(ul_bits_table(10))
+    assert np.all((per_peer >= 1104) & (per_peer <= 1104 + 24))
+    assert ul_bits(2) == 3472
+    assert ul_bits(0, 0) < ul_bits(0, 128)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), k=st.integers(1, 49), kind=st.sampled_from(["logits", "actions"]))
+def test_dl_roundtrip_and_size(seed, k, kind):
+    rng = np.random.default_rng(seed)
+    ids = rng.choice(60000, size=k, replace=False)
+    if kind == "logits":
+        lg = rng.normal(0, 2, size=(k, 5)).astype(np.float32)
+        data = encode_dl(9, int(ids[0]), ids, lg)
+        p = decode_dl(data)
+        assert p.actions is None and p.logits.shape == (k, 5)
+        y = lg - lg.max(axis=1, keepdims=True)  # sent shifted: softmax-invariant
+        assert np.all(np.abs(p.logits - y) <= np.abs(y).max(axis=1, keepdims=True) / 254 + 1e-5)
+        e1, e2 = np.exp(p.logits), np.exp(y)
+        assert np.allclose(e1 / e1.sum(1, keepdims=True), e2 / e2.sum(1, keepdims=True), atol=0.05)
+    else:
+        ac = rng.integers(0, 5, size=k)
+        data = encode_dl(9, int(ids[0]), ids, actions=ac)
+        p = decode_dl(data)
+        assert p.logits is None and np.array_equal(p.actions, ac)
+    assert 8 * len(data) == dl_bits(k - 1, kind)
+    assert p.t == 9 and p.receiver_id == ids[0] and np.array_equal(p.agent_ids, ids)
+
+
+def test_dl_size_is_affine_in_fov():
+    t = dl_bits_table(20, "logits")
+    b1 = np.diff(t)
+    assert np.all(b1 == b1[0]) and b1[0] == 88  # 16 id + 40 logits + 32 scale
+    assert np.all(np.diff(dl_bits_table(20, "actions")) == 24)
+
+
+def test_dl_masked_logits_survive():
+    lg = np.array([[0.0, -np.inf, 1.5, -1e9, 2.0]], np.float32)
+    p = decode_dl(encode_dl(0, 3, [3], lg))
+    assert np.argmax(p.logits[0]) == 4 and np.all(np.isfinite(p.logits))
+    assert p.logits[0, 1] == p.logits[0, 3] == pytest.approx(-32.0)
+    assert p.logits[0, 2] == pytest.approx(-0.5, abs=0.13) and p.logits[0, 4] == 0.0
+    with pytest.raises(WireError):
+        encode_dl(0, 3, [3], np.array([[np.inf, 0, 0, 0, 0]], np.float32))
+
+
+@pytest.mark.parametrize("bad", [
+    dict(t=-1), dict(t=2**32), dict(sender_id=70000), dict(peer_ids=[1, 2], peer_pos=[[0, 0]]),
+    dict(sender_pos=(0, -1)), dict(hidden=np.full((1, 4), np.nan, np.float32)),
+    dict(hidden=np.zeros((2, 4), np.float32)),
+])
+def test_encode_bad(bad):
+    m = dict(t=0, sender_id=0, sender_pos=(1, 2), peer_ids=[], peer_pos=np.zeros((0, 2)), hidden=None)
+    m.update(bad)
+    with pytest.raises(WireError):
+        encode_ul(**m)
+
+
+def test_decode_bad():
+    good = encode_ul(1, 2, (3, 4), [5], [[6, 7]], np.ones((2, 8), np.float32))
+    for data in (b"", b"\x00", good[:-1], good + b"\x00", b"\xc1", msgpack.packb({"a": 1}),
+                 msgpack.packb([1, 1, b"xx", b"", b"", None, None])):
+        with pytest.raises(WireError):
+            decode_ul(data)
+    wrong_version = msgpack.packb([2] + msgpack.unpackb(good)[1:])
+    with pytest.raises(WireError, match="version 2"):
+        decode_ul(wrong_version)
+    with pytest.raises(WireError, match="kind"):
+        decode_dl(good)
+    with pytest.raises(WireError):
+        decode_ul("not bytes")
+    assert issubclass(WireError, ValueError)
+
+
+@settings(max_examples=150, deadline=None)
+@given(data=st.binary(max_size=300))
+def test_garbage_only_raises_wire_error(data):
+    for dec in (decode_ul, decode_dl):
+        try:
+            dec(data)
+        except WireError:
+            pass
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), pos=st.integers(0, 400))
+def test_mutated_bytes_only_raise_wire_error(seed, pos):
+    rng = np.random.default_rng(seed)
+    good = bytearray(encode_ul(**_ul(rng, 2, 16)))
+    good[pos % len(good)] ^= int(rng.integers(1, 256))
+    try:
+        decode_ul(bytes(good))
+    except WireError:
+        pass
+
+
+def test_version_constant():
+    assert packets.VERSION == 1
+    assert msgpack.unpackb(encode_dl(0, 0, [0], actions=[0]))[0] == packets.VERSION
+
+
+def test_bad_scale_is_wire_error():
+    good = msgpack.unpackb(encode_ul(1, 2, (3, 4), [], np.zeros((0, 2)), np.ones((1, 4), np.float32)))
+    for s in (np.float32(3e38), np.float32(-1.0), np.float32(np.nan), np.float32(0.0)):
+        bad = list(good)
+        bad[6] = np.array([s], "<f4").tobytes()
+        with np.errstate(all="raise"):
+            with pytest.raises(WireError, match="scale"):
+                decode_ul(msgpack.packb(bad))
