@@ -86,3 +86,25 @@ def assert_usage_error(rc: int, stderr: str, field: str) -> None:
 @pytest.fixture
 def cdc():
     return run_cdc
+
+
+def reference_bfs(obstacles, goal: int):
+    """Moves from every cell to ``goal`` by plain BFS on the 4-connected grid (2**30 if none)."""
+    from collections import deque
+
+    import numpy as np
+
+    h, w = obstacles.shape
+    dist = np.full(h * w, 2**30, np.int64)
+    if obstacles.ravel()[goal]:
+        return dist
+    dist[goal] = 0
+    q = deque([goal])
+    while q:
+        c = q.popleft()
+        r, k = divmod(c, w)
+        for rr, kk in ((r - 1, k), (r + 1, k), (r, k - 1), (r, k + 1)):
+            if 0 <= rr < h and 0 <= kk < w and not obstacles[rr, kk] and dist[rr * w + kk] > dist[c] + 1:
+                dist[rr * w + kk] = dist[c] + 1
+                q.append(rr * w + kk)
+    return dist

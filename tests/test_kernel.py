@@ -352,12 +352,12 @@ def reference_step(nbr, pos, intents, goals, u_kernel, u_side, u_prio, eps):
     return new, events, wait
 
 
-@settings(max_examples=250, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), h=st.integers(1, 7), w=st.integers(1, 7), density=st.floats(0.0, 0.5),
        fill=st.floats(0.05, 1.0), eps=st.sampled_from([(0.0, 0.0, 0.0), (0.05, 0.05, 0.0), (0.2, 0.3, 0.2),
                                                         (1.0, 0.0, 0.0), (0.0, 0.0, 1.0)]),
-       ties=st.booleans())
-def test_kernel_matches_the_reference_and_keeps_invariants(seed, h, w, density, fill, eps, ties):
+       ties=st.booleans(), cycles=st.integers(0, 3))
+def test_kernel_matches_the_reference_and_keeps_invariants(seed, h, w, density, fill, eps, ties, cycles):
     rng = np.random.default_rng(seed)
     grid = random_map(h, w, density, seed)
     free = grid.free_cells
@@ -366,6 +366,16 @@ def test_kernel_matches_the_reference_and_keeps_invariants(seed, h, w, density, 
     n = max(1, int(round(fill * len(free))))
     pos = rng.choice(free, n, replace=False).astype(np.int64)
     intents = rng.integers(0, 5, n)
+    # Plant rotation cycles (random intents almost never make one): a 2x2 block of free cells,
+    # occupied, turning clockwise or counter-clockwise.
+    at = {int(c): i for i, c in enumerate(pos)}
+    for _ in range(cycles if h > 1 and w > 1 else 0):
+        r, c = int(rng.integers(0, h - 1)), int(rng.integers(0, w - 1))
+        block = [grid.cell(r, c), grid.cell(r, c + 1), grid.cell(r + 1, c + 1), grid.cell(r + 1, c)]
+        if all(b in at for b in block):
+            turn = [RIGHT, DOWN, LEFT, UP] if rng.random() < 0.5 else [DOWN, LEFT, UP, RIGHT]
+            for b_cell, a in zip(block, turn):
+                intents[at[b_cell]] = a
     goals = np.where(rng.random(n) < 0.2, pos, rng.choice(free, n))
     u = rng.random((3, n))
     if ties:

@@ -119,6 +119,8 @@ def run_bench(configs: list[tuple[str, int]], maps_dir: str | None, repeats: int
         from services.bench.pogema_ref import load_pogema
 
         pg, why = load_pogema()
+        if pg is not None:
+            why = None
     rows: list[dict] = []
     for map_name, n in configs:
         grid = resolve_map(map_name, maps_dir)
@@ -129,14 +131,21 @@ def run_bench(configs: list[tuple[str, int]], maps_dir: str | None, repeats: int
         if pg is not None:
             from services.bench.pogema_ref import make_env
 
-            penv = make_env(pg, grid, n, fov, seed, max_steps=(steps + 10) * (repeats + 1))
+            try:
+                penv = make_env(pg, grid, n, fov, seed, max_steps=steps + 10)
+            except Exception as e:  # noqa: BLE001 - the reference failing must not end our benchmark
+                why = f"failed on {grid.name} N={n}: {type(e).__name__}: {e}"
         ours, theirs, episodes, tncts = [], [], [], []
         for _ in range(repeats):
             ours.append(time_env(grid, n, steps, seed, fov))
             if penv is not None:
                 from services.bench.pogema_ref import time_random_steps
 
-                theirs.append(time_random_steps(penv, n, steps, seed))
+                try:
+                    theirs.append(time_random_steps(penv, n, steps, seed))
+                except Exception as e:  # noqa: BLE001
+                    why = f"failed on {grid.name} N={n}: {type(e).__name__}: {e}"
+                    penv, theirs = None, []
             e_s, tnct = time_episode(map_name, maps_dir, n, seed, fov)
             episodes.append(e_s)
             tncts.append(tnct)
@@ -157,7 +166,7 @@ def run_bench(configs: list[tuple[str, int]], maps_dir: str | None, repeats: int
             log(f"  {grid.name} N={n}: done")
     if memory:
         rows.append(measure_memory(maps_dir, seed))
-    return rows, (None if pg is not None else why)
+    return rows, why if (pg is None or why) else None
 
 
 # ---------------------------------------------------------------------------------- output

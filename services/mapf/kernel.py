@@ -61,17 +61,17 @@ def kernel_step(pos, intents, goals, u_kernel, u_side, u_prio, nbr, eps_stay, ep
         c = nbr[p, r]
         wall = c < 0
         mv = (r != 0) & (not wall)
-        ev = np.uint8(16) if r != a else np.uint8(0)
+        ev = np.uint8(16) if r != a else np.uint8(0)  # EV_SLIP: the kernel deviated from the intent
         if wall:
-            ev |= np.uint8(1)
+            ev |= np.uint8(1)  # EV_WALL (bounce-to-stay)
         events[i] = ev
         wcode = 0
         if wall:
-            wcode = 4
+            wcode = 4  # WAIT_WALL
         if r == 0:
-            wcode = 3
+            wcode = 3  # WAIT_KERNEL
         if a == 0:
-            wcode = 2 if p != goals[i] else 1
+            wcode = 2 if p != goals[i] else 1  # WAIT_INTENT / WAIT_GOAL
         wait[i] = wcode
         tgt[i] = c if mv else p
         moving[i] = mv
@@ -91,13 +91,14 @@ def kernel_step(pos, intents, goals, u_kernel, u_side, u_prio, nbr, eps_stay, ep
         if events[i] & 4:
             moving[i] = False
             tgt[i] = pos[i]
-            wait[i] = 6
+            wait[i] = 6  # WAIT_EDGE
         else:
             movers[k] = i
             k += 1
     m = k
 
-    # Vertex conflicts: smallest uniform priority wins.
+    # Vertex conflicts: the contender with the smallest uniform priority wins (a uniform winner;
+    # on equal priorities the lower id). scratch is the caller's (H*W,) array of -1.
     for q in range(m):
         i = movers[q]
         c = tgt[i]
@@ -115,7 +116,7 @@ def kernel_step(pos, intents, goals, u_kernel, u_side, u_prio, nbr, eps_stay, ep
         c = tgt[i]
         if scratch[c] != i:
             moving[i] = False
-            wait[i] = 5
+            wait[i] = 5  # WAIT_VERTEX
             tgt[i] = pos[i]
         else:
             movers[k] = i
@@ -124,7 +125,9 @@ def kernel_step(pos, intents, goals, u_kernel, u_side, u_prio, nbr, eps_stay, ep
         scratch[tgt[movers[q]]] = -1
     m = k
 
-    # Blocked fixed point over the survivors (functional graph of paths and cycles).
+    # Blocked fixed point over the survivors. Each cell now has at most one incoming mover, so
+    # "i waits for the occupant of its target" is a functional graph of paths and cycles.
+    # state: 0 unknown, 1 moves, 2 stays, 3 on the current chain.
     state = np.full(n, 2, np.int8)
     for q in range(m):
         state[movers[q]] = 0
@@ -142,7 +145,7 @@ def kernel_step(pos, intents, goals, u_kernel, u_side, u_prio, nbr, eps_stay, ep
                 outcome = s
                 break
             if s == 3:
-                outcome = 1
+                outcome = 1  # a rotation cycle (length >= 3, swaps are gone) moves, and so does its tail
                 break
             state[j] = 3
             chain[kk] = j
@@ -159,8 +162,8 @@ def kernel_step(pos, intents, goals, u_kernel, u_side, u_prio, nbr, eps_stay, ep
         if state[i] == 2:
             moving[i] = False
             tgt[i] = pos[i]
-            events[i] |= 8
-            wait[i] = 7
+            events[i] |= 8  # EV_BLOCKED
+            wait[i] = 7  # WAIT_BLOCKED
         else:
             occ[pos[i]] = -1
     for i in range(n):

@@ -1,0 +1,106 @@
+"""``local-astar``: legal actions only, shortest paths, independence from the process split,
+better than random, and an on-board runtime that never imports torch."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from edge_agent.local_astar import LocalAStar
+from services.mapf.controller import select_actions
+from services.mapf.env import EnvConfig, LifelongEnv
+from services.mapf.grid import Grid
+from services.mapf.maps import maze_map, random_map
+
+from .conftest import REPO, reference_bfs
+
+
+def episode(grid: Grid, n: int, steps: int, seed: int, policy: str = "astar", eps=(0.05, 0.05, 0.0),
+            check_legal: bool = False) -> LifelongEnv:
+    env = LifelongEnv(grid, EnvConfig(agents=n, steps=steps, seed=seed, eps=eps))
+    pol = LocalAStar()
+    pol.reset(grid, np.arange(n), env.cache, seed)
+    rng = np.random.default_rng(seed)
+    while not env.done:
+        obs = env.observe()
+        if policy == "astar":
+            logits = pol.act(obs)
+            assert logits.shape == (n, 5) and np.isfinite(logits).all()
+            a = select_actions(logits, obs.mask)
+            if check_legal:
+                assert obs.mask[np.arange(n), a].all()  # the selected action is legal
+                raw = np.argmax(logits, axis=1)  # even without the mask it never picks a wall
+                assert obs.mask[np.arange(n), raw].all()
+        else:
+            a = np.where(obs.mask[np.arange(n), (u := rng.integers(0, 5, n))], u, 0)
+        env.step(a)
+    return env
+
+
+@pytest.mark.parametrize("grid,n", [(random_map(24, 24, 0.3, 2), 120), (maze_map(21, 21, 1, 4), 40),
+                                    (random_map(16, 16, 0.1, 9), 200)], ids=["random", "maze", "crowded"])
+def test_never_emits_an_illegal_action(grid, n):
+    env = episode(grid, n, 60, seed=3, check_legal=True)
+    assert env.episode.event_counts["wall"] == env.episode.wait_counts["wall"]
+    # With ε = (stay, side, 0), wall bounces come only from side slips, never from the policy.
+    assert env.episode.event_counts["wall"] <= env.episode.event_counts["slip"]
+
+
+def test_no_walls_at_all_without_slips():
+    env = episode(random_map(20, 20, 0.3, 5), 60, 60, seed=1, eps=(0.0, 0.0, 0.0))
+    assert env.episode.event_counts["wall"] == 0 and env.episode.event_counts["slip"] == 0
+
+
+def test_single_agent_follows_a_shortest_path():
+    grid = maze_map(25, 25, 1, 7)
+    env = LifelongEnv(grid, EnvConfig(agents=1, seed=2, eps=(0.0, 0.0, 0.0)))
+    pol = LocalAStar()
+    pol.reset(grid, np.arange(1), env.cache, 0)
+    for _ in range(4):  # four consecutive tasks, each in exactly d(start, goal) steps
+        d = int(reference_bfs(grid.obstacles, int(env.goals[0]))[env.pos[0]])
+        for k in range(d):
+            obs = env.observe()
+            info = env.step(select_actions(pol.act(obs), obs.mask))
+            assert info.moved[0]
+            assert info.completed[0] == (k == d - 1)
+
+
+def test_beats_random():
+    grid = random_map(32, 32, 0.2, 1)
+    astar = episode(grid, 64, 128, seed=0).episode.completed
+    rand = episode(grid, 64, 128, seed=0, policy="random").episode.completed
+    assert astar >= 5 * max(rand, 1), (astar, rand)
+    assert astar > 100
+
+
+def test_same_actions_however_agents_are_split():
+    """Randomness is keyed by (seed, step, agent id): hosting the agents on two edge processes
+    gives the same logits as hosting them all in one."""
+    grid = random_map(20, 20, 0.2, 3)
+    n = 50
+    env = LifelongEnv(grid, EnvConfig(agents=n, seed=4))
+    whole = LocalAStar()
+    whole.reset(grid, np.arange(n), env.cache, 9)
+    parts = [np.arange(0, n, 3), np.setdiff1d(np.arange(n), np.arange(0, n, 3))]
+    split = []
+    for ids in parts:
+        p = LocalAStar()
+        p.reset(grid, ids, env.cache, 9)
+        split.append(p)
+    escapes = 0
+    for _ in range(60):
+        obs = env.observe()
+        logits = whole.act(obs)
+        for ids, p in zip(parts, split):
+            assert np.array_equal(p.act(obs.subset(ids)), logits[ids])
+        escapes += int((logits > 1e5).any(axis=1).sum())  # a sidestep was chosen
+        env.step(select_actions(logits, obs.mask))
+    assert escapes > 0  # the deadlock escape (keyed randomness) was exercised
+
+
+def test_edge_agent_never_imports_torch():
+    code = "import edge_agent.local_astar, sys; assert 'torch' not in sys.modules, 'torch imported'"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert p.returncode == 0, p.stderr
