@@ -14,6 +14,9 @@ $(STAMP): pyproject.toml
 	# The benchmark reference, POGEMA 1.4.0, pins numpy<=1.26 and pydantic 1; it runs fine on
 	# numpy 2 and pydantic.v1 (see services/bench/pogema_ref.py), so it is installed without its pins.
 	$(PY) -m pip install -q --no-deps pogema==1.4.0 gymnasium==0.28.1 jax-jumpy==1.0.0 farama-notifications cloudpickle
+	# Headless Chromium for the dashboard browser test (Debian packages; skipped where apt is absent).
+	command -v chromium >/dev/null 2>&1 || ! command -v apt-get >/dev/null 2>&1 || \
+		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null)
 	touch $(STAMP)
 
 run: setup

@@ -32,7 +32,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from services.mapf.conflicts import predicted_conflicts, in_windows, shortest_moves
+from services.mapf.conflicts import believed_unique, in_windows, predicted_conflicts, shortest_moves
 from services.mapf.controller import CloudView, one_hot_logits
 from services.mapf.grid import Grid
 from services.mapf.heuristics import DistanceCache
@@ -43,8 +43,8 @@ class OdrmAStar:
     name = "odrm-astar"
     mode = "override"
 
-    def __init__(self, tau_ms: float = 20.0, window: int = 9, horizon: int = 8, epsilon: float = 1.0,
-                 lookahead: int = 1, **_):
+    def __init__(self, tau_ms: float = 20.0, window: int = 9, horizon: int = 4, epsilon: float = 10.0,
+                 lookahead: int = 1, deepening: bool = True, **_):
         if tau_ms <= 0:
             raise ValueError(f"tau_ms: must be positive, got {tau_ms}")
         if window < 1 or window % 2 == 0:
@@ -54,6 +54,7 @@ class OdrmAStar:
         self.horizon = int(horizon)
         self.epsilon = float(epsilon)
         self.lookahead = int(lookahead)
+        self.deepening = bool(deepening)
 
     def reset(self, grid: Grid, num_agents: int, cache: DistanceCache, seed: int) -> None:
         self.grid = grid
@@ -95,7 +96,7 @@ class OdrmAStar:
         pos = np.asarray(view.positions, np.int64)
         goals = np.asarray(view.goals, np.int64)
         self._refresh(goals)
-        known = np.flatnonzero(pos >= 0)
+        known = np.flatnonzero(believed_unique(pos, view.last_seen))
         actions = np.zeros(n, np.int64)
         report = {"t": int(view.t), "odrm_ran": False, "windows": 0, "planned": 0, "status": "", "odrm_ms": 0.0,
                   "expansions": 0, "max_group": 0}
@@ -117,11 +118,12 @@ class OdrmAStar:
                 starts = kp[sel].tolist()
                 g_sel = goals[known[sel]].tolist()
                 dists = [self._dlist(g) for g in g_sel]
-                res = odrm.solve(self._moves, dists, starts, g_sel, ext, horizon=self.horizon, epsilon=self.epsilon,
-                                 deadline=deadline)
+                fn = odrm.solve_deepening if self.deepening else odrm.solve
+                res = fn(self._moves, dists, starts, g_sel, ext, horizon=self.horizon, epsilon=self.epsilon,
+                         deadline=deadline)
                 report.update(odrm_ran=True, planned=int(len(sel)), status=res.status,
                               odrm_ms=round(res.elapsed_s * 1e3, 3), expansions=int(res.expansions),
-                              max_group=int(res.max_group))
+                              max_group=int(res.max_group), horizon=res.horizon or self.horizon)
                 step = res.first_step()
                 if step is not None:
                     step = np.asarray(step, np.int64)

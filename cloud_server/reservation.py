@@ -1,18 +1,61 @@
-"""``reserve-astar``: the simple centralized controller (shortest paths + a one-step reservation table).
+"""``reserve-astar``: the simple centralized controller, shortest paths with a one-step reservation table.
 
-For the agents the cloud may answer this step, in priority order (the agent farthest from its
-goal first; ties by id), each takes the best move along its distance field whose target cell is
-neither reserved by a higher-priority agent nor a swap with one; cells of agents the cloud
-believes are standing there (reported this step but not answered) are reserved as obstacles.
-Everything comes from the cloud's belief, never ground truth. Deterministic.
+The agents the cloud can answer are taken in priority order (steps since their goal was
+assigned, ties by a fixed per-agent offset, as in PIBT). Each takes the unreserved neighbouring
+cell closest to its goal (waiting ranks between progress and retreat; a cell where an agent not
+yet decided stands costs a little more), never a cell whose agent already moves into its own
+cell (a swap), and reserves it. Agents the cloud cannot answer run local A*: their predicted next
+cell is reserved first. Unlike PIBT, nobody is pushed out of the way; a move into a cell whose
+occupant ends up staying is left to the arbitration.
 """
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 
+from services.mapf.conflicts import believed_unique, shortest_moves
 from services.mapf.controller import CloudView, one_hot_logits
 from services.mapf.grid import Grid
-from services.mapf.heuristics import UNREACHABLE, DistanceCache
+from services.mapf.heuristics import DistanceCache
+from services.mapf.pibt import Pibt
+
+
+@nb.njit(cache=True, nogil=True)
+def reserve_step(nbr, dist, pos, order, fixed_next, occ_now, reserved, q_to):
+    n = pos.shape[0]
+    for i in range(n):
+        q_to[i] = -1
+        if pos[i] >= 0:
+            occ_now[pos[i]] = i
+    for i in range(n):
+        if pos[i] >= 0 and fixed_next[i] >= 0:
+            q_to[i] = fixed_next[i]
+            reserved[fixed_next[i]] = i
+    for k in range(order.shape[0]):
+        i = order[k]
+        p = pos[i]
+        best = p
+        bd = np.float64(dist[i, p]) + 0.5
+        for a in range(1, 5):
+            c = nbr[p, a]
+            if c < 0 or reserved[c] != -1:
+                continue
+            j = occ_now[c]
+            if j != -1 and q_to[j] == p:
+                continue  # swap
+            dv = np.float64(dist[i, c])
+            if j != -1 and q_to[j] == -1:
+                dv += 0.25
+            if dv < bd:
+                bd = dv
+                best = c
+        q_to[i] = best
+        reserved[best] = i
+    for i in range(n):
+        if pos[i] >= 0:
+            occ_now[pos[i]] = -1
+        if q_to[i] >= 0:
+            reserved[q_to[i]] = -1
 
 
 class ReservationPlanner:
@@ -20,56 +63,35 @@ class ReservationPlanner:
     mode = "override"
 
     def __init__(self, tau_ms: float = 20.0, **_):
-        self.tau_ms = tau_ms
+        pass
 
     def reset(self, grid: Grid, num_agents: int, cache: DistanceCache, seed: int) -> None:
         self.grid = grid
-        self.cache = cache
-        self.n = num_agents
+        self.n = int(num_agents)
+        self.core = Pibt(grid, self.n, cache, seed)  # distance rows and priorities
+        self._occ = np.full(grid.size, -1, np.int64)
+        self._res = np.full(grid.size, -1, np.int64)
+        self._q = np.full(self.n, -1, np.int64)
 
     def plan(self, view: CloudView) -> np.ndarray:
-        out = np.zeros((self.n, 5), np.float32)
-        answer = np.flatnonzero(view.answer & (view.positions >= 0))
-        if len(answer) == 0:
-            return out
-        nbr = self.grid.neighbors
-        pos = view.positions
-        dist = np.array([self.cache.field(view.goals[i])[pos[i]] for i in answer], np.int64)
-        order = answer[np.lexsort((answer, -dist))]
-        reserved: dict[int, int] = {}  # cell -> agent that will be there next step
-        fresh = np.flatnonzero(view.reported & ~view.answer & (view.positions >= 0))
-        for j in fresh:
-            reserved[int(pos[j])] = int(j)
-        leaving: dict[int, int] = {}  # cell -> agent moving out of it (for swap checks)
+        core = self.core
+        pos = np.asarray(view.positions, np.int64)
+        goals = np.asarray(view.goals, np.int64)
+        known = believed_unique(pos, view.last_seen)
+        pos = np.where(known, pos, -1)
+        planned = np.asarray(view.answer, bool) & known
+        core.refresh(goals, int(view.t))
+        fixed = np.full(self.n, -1, np.int64)
+        others = np.flatnonzero(known & ~planned)
+        if len(others):
+            occupied = np.zeros(self.grid.size, bool)
+            occupied[pos[known]] = True
+            a = shortest_moves(core.nbr, core.dist[others], pos[others], occupied)
+            fixed[others] = core.nbr[pos[others], a]
+        pl = np.flatnonzero(planned)
+        order = core.order(pl, int(view.t), pos)
+        reserve_step(core.nbr, core.dist, pos, order, fixed, self._occ, self._res, self._q)
         actions = np.zeros(self.n, np.int64)
-        planned = set()
-        for i in order:
-            f = self.cache.field(view.goals[i])
-            here = int(pos[i])
-            cand = []
-            for a in range(5):
-                c = nbr[here, a]
-                if c < 0:
-                    continue
-                d = f[c] if f[c] < UNREACHABLE else 2**30
-                cand.append((d + (0.5 if a == 0 else 0.0), a, int(c)))
-            cand.sort()
-            choice = 0
-            for _, a, c in cand:
-                if c in reserved and reserved[c] != i:
-                    continue
-                if a != 0 and leaving.get(c) is not None and int(pos[leaving[c]]) == c and \
-                        actions[leaving[c]] != 0 and int(nbr[c, actions[leaving[c]]]) == here:
-                    continue  # swap with a higher-priority agent
-                occupant = next((j for j in planned if int(pos[j]) == c), None)
-                if a != 0 and occupant is not None and actions[occupant] == 0:
-                    continue  # its occupant stays
-                choice = a
-                break
-            actions[i] = choice
-            target = int(nbr[here, choice]) if choice else here
-            reserved[target] = int(i)
-            leaving[here] = int(i)
-            planned.add(int(i))
-        out[answer] = one_hot_logits(actions[answer])
-        return out
+        if len(pl):
+            actions[pl] = core.actions(pos, self._q, pl)
+        return one_hot_logits(actions)

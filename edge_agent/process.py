@@ -30,8 +30,9 @@ def _obs_from_msg(msg: dict) -> Observation:
 def run_edge(node: Node, edge_index: int, agent_ids: range, controller, grid: Grid, seed: int,
              timing: StepTiming, has_cloud: bool, cloud_mode: str = "override", steps: int | None = None) -> dict:
     keys = node.keys
-    _warm(controller, grid)
-    controller.reset(grid, np.arange(agent_ids.start, agent_ids.stop), DistanceCache(grid), seed)
+    # The controller keeps its agents' current fields; the cache only spares repeated BFS, so a
+    # small budget keeps the on-board footprint flat over a long run.
+    controller.reset(grid, np.arange(agent_ids.start, agent_ids.stop), DistanceCache(grid, max_bytes=2 * 2**20, compiled=False), seed)
     node.subscribe(keys.obs(edge_index))
     node.subscribe(keys.control)
     if has_cloud:
@@ -125,18 +126,6 @@ def run_edge(node: Node, edge_index: int, agent_ids: range, controller, grid: Gr
         pass
     stats["bad_messages"] = node.bad_messages
     return stats
-
-
-def _warm(controller, grid: Grid) -> None:
-    """Run the controller once on a throwaway observation so JIT compilation happens before the
-    first deadline (the caller resets the controller afterwards)."""
-    from services.mapf.env import EnvConfig, LifelongEnv
-    from services.mapf.warmup import warmup
-
-    warmup()
-    env = LifelongEnv(grid, EnvConfig(agents=1, steps=1, seed=0))
-    controller.reset(grid, np.arange(1), DistanceCache(grid), 0)
-    controller.act(env.observe())
 
 
 class _Quit(Exception):

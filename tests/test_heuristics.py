@@ -67,7 +67,8 @@ def test_cache_computes_each_goal_once():
 
 def test_cache_is_a_bounded_lru():
     g = empty_map(16, 16)
-    cache = DistanceCache(g, max_bytes=1)  # the floor: 64 fields
+    assert DistanceCache(g, max_bytes=1).max_fields == 8  # the floor
+    cache = DistanceCache(g, max_bytes=64 * 4 * g.size)
     assert cache.max_fields == 64
     goals = g.free_cells[:71]
     for q in goals[:70]:

@@ -16,6 +16,7 @@ GROUPS = [
     "services.cli.serve",
     "services.cli.exp",
     "services.cli.service",
+    "services.cli.router",
 ]
 
 

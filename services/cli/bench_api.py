@@ -1,7 +1,8 @@
 """``cdc bench api``: control-plane read latency under load while an experiment runs.
 
 1,000 ``GET /experiments/{id}`` from 50 concurrent keep-alive clients on loopback while a
-service-mode experiment runs (batch mode where service mode is not installed). Pass when
+service-mode experiment runs (batch mode where service mode is not installed); in service mode
+the round is repeated (0.5 s apart) until the experiment ends, so its whole run is under load. Pass when
 p99 <= 50 ms, no errors, and the experiment's deadline-miss rate is no worse than in the same
 experiment without the load (service mode; 1 percentage point of slack for noise). In batch mode
 there are no deadlines; the bench reports the step time before and during the load instead
@@ -35,6 +36,10 @@ def add_bench_api(bench_subparsers) -> argparse.ArgumentParser:
     p.add_argument("--tpkt", type=float, default=0.1)
     p.add_argument("--controller", default="local-astar")
     p.add_argument("--cold", action="store_true", help="open each client's connection inside the timed window")
+    p.add_argument("--once", action="store_true",
+                   help="one round of requests only (default: repeat the round, with --pause between rounds, "
+                        "until the experiment ends, so the whole run is under load)")
+    p.add_argument("--pause", type=float, default=0.5, help="seconds between rounds (default 0.5)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_api)
     return p
@@ -121,6 +126,23 @@ def run_bench(args) -> dict:
         out["load"] = load.summary()
         out["ran_during_load"] = e["status"] == "running" and t_end > t_start
         out["steps_during_load"] = [t_start, t_end]
+        if mode == "service" and not args.once:
+            # keep the experiment under load to its end: repeat the round (after a pause)
+            total = load
+            rounds = 1
+            while True:
+                time.sleep(args.pause)
+                _, e = call("GET", f"/experiments/{eid}")
+                if e["status"] != "running":
+                    break
+                r = run_load(base, f"/experiments/{eid}", args.requests, args.concurrency, preconnect=not args.cold)
+                total.latencies_s += r.latencies_s
+                total.errors += r.errors
+                for k, v in r.statuses.items():
+                    total.statuses[k] = total.statuses.get(k, 0) + v
+                total.wall_s += r.wall_s
+                rounds += 1
+            out["all_rounds"] = dict(total.summary(), rounds=rounds)
         if mode == "batch":
             call("POST", f"/experiments/{eid}/stop")
             _wait(call, eid, lambda e: e["status"] not in ("queued", "running"), 60, "stop")
@@ -138,6 +160,11 @@ def run_bench(args) -> dict:
         checks = {"p99_le_50ms": lat["p99"] is not None and lat["p99"] <= P99_LIMIT_MS,
                   "no_errors": out["load"]["errors"] == 0 and out["load"]["requests"] == args.requests,
                   "experiment_ran_during_load": bool(out["ran_during_load"])}
+        if "all_rounds" in out:
+            a = out["all_rounds"]
+            checks["all_rounds_p99_le_50ms"] = a["latency_ms"]["p99"] is not None and \
+                a["latency_ms"]["p99"] <= P99_LIMIT_MS
+            checks["all_rounds_no_errors"] = a["errors"] == 0
         if mode == "service":
             b, l = baseline["deadline_miss_rate"], out["loaded"]["deadline_miss_rate"]
             checks["deadline_misses_no_worse"] = (b is not None and l is not None and l <= b + MISS_SLACK)
@@ -160,6 +187,11 @@ def format_report(r: dict) -> str:
              f"  throughput        {r['load']['rps']} req/s  errors {r['load']['errors']}  statuses {r['load']['statuses']}",
              f"  experiment        steps {r['steps_during_load'][0]}..{r['steps_during_load'][1]} during the load "
              f"(ran during load: {r['ran_during_load']})"]
+    if "all_rounds" in r:
+        a = r["all_rounds"]
+        al = a["latency_ms"]
+        lines.append(f"  whole run         {a['rounds']} rounds, {a['requests']} requests: p50 {al['p50']}  "
+                     f"p99 {al['p99']}  max {al['max']}  errors {a['errors']}")
     if r["mode"] == "service":
         lines.append(f"  deadline misses   without load {r['baseline']['deadline_miss_rate']}  "
                      f"with load {r['loaded']['deadline_miss_rate']}")

@@ -119,12 +119,12 @@ def _wait_exp(cl: Client, eid: str, quiet: bool) -> dict:
     last = None
     while True:
         e = cl.call("GET", f"/experiments/{eid}")
-        if not quiet and (e["status"], e["progress"]["t"]) != last:
+        if not quiet and sys.stderr.isatty() and (e["status"], e["progress"]["t"]) != last:
             last = (e["status"], e["progress"]["t"])
             print(f"\r{eid} {e['status']:<11} {e['progress']['t']}/{e['progress']['steps']}  TNCT {e['tnct']}",
                   end="", file=sys.stderr, flush=True)
         if e["status"] in TERMINAL:
-            if not quiet:
+            if not quiet and sys.stderr.isatty():
                 print(file=sys.stderr)
             return e
         time.sleep(0.5)
@@ -294,10 +294,10 @@ def cmd_sweep_submit(args) -> int:
         while s["status"] in ("queued", "running"):
             time.sleep(1.0)
             s = cl.call("GET", f"/sweeps/{s['id']}")
-            if not args.json:
+            if not args.json and sys.stderr.isatty():
                 print(f"\r{s['id']} {s['status']:<10} {s['counts'].get('completed', 0)}/{s['n_experiments']}",
                       end="", file=sys.stderr, flush=True)
-        if not args.json:
+        if not args.json and sys.stderr.isatty():
             print(file=sys.stderr)
     if args.json:
         _print_json(s)

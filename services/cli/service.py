@@ -61,26 +61,33 @@ def cmd_world(args) -> int:
     return 0
 
 
-def cmd_edge(args) -> int:
-    from edge_agent.process import run_edge
-    from services.bus.keys import parse_agent_range
-    from services.mapf.maps import resolve_map
+def edge_argv(cfg, config_path: str, endpoint: str, run_id: str, edge_index: int, agents: str,
+              bus_config: str | None = None) -> list[str]:
+    """Arguments for ``python -m edge_agent`` resolved from a run config (the top floor knows the
+    controller registry; the edge gets only the class to run and how the cloud answers)."""
     from services.runner.controllers import CONTROLLERS
+    from services.runner.service import timing_for
 
-    cfg, node, session, timing = _setup(args)
-    agents = parse_agent_range(args.agents)
-    if agents.stop > cfg.agents:
-        raise ValueError(f"--agents: {args.agents} outside 0-{cfg.agents - 1}")
     spec = CONTROLLERS[cfg.controller]
-    grid = resolve_map(cfg.map, cfg.maps_dir)
     cloud = spec.make_cloud(tau_ms=cfg.tau_ms) if spec.cloud else None
-    stats = {}
-    try:
-        stats = run_edge(node, args.edge_index, agents, spec.make_edge(), grid, cfg.seed, timing,
-                         has_cloud=cloud is not None, cloud_mode=getattr(cloud, "mode", "override"))
-    finally:
-        _finish(node, session, f"edge/{args.edge_index}", _lite(stats))
-    return 0
+    timing = timing_for(cfg)
+    argv = ["--endpoint", endpoint, "--run-id", run_id, "--config", config_path, "--edge-index", str(edge_index),
+            "--agents", agents, "--local", spec.edge, "--cloud-mode", cloud.mode if cloud else "none",
+            "--tpkt", str(timing.tpkt), "--air-s", str(timing.air_s)]
+    if timing.lockstep:
+        argv.append("--lockstep")
+    if bus_config:
+        argv += ["--bus-config", bus_config]
+    return argv
+
+
+def cmd_edge(args) -> int:
+    from edge_agent.__main__ import main as edge_main
+    from services.runner.config import RunConfig
+
+    cfg = RunConfig.from_dict(json.loads(Path(args.config).read_text())).validate()
+    return edge_main(edge_argv(cfg, args.config, args.endpoint, args.run_id, args.edge_index, args.agents,
+                               args.bus_config))
 
 
 def cmd_channel(args) -> int:

@@ -64,7 +64,7 @@ class State:
 
     def stop(self) -> None:
         if self.start_runner:
-            self.launcher.shutdown()
+            self.launcher.shutdown(grace_s=self.settings.stop_grace_s)
         self.store.close()
         if self._lock_file is not None:
             self._lock_file.close()

@@ -6,6 +6,10 @@ import json
 import threading
 
 _lock = threading.Lock()
+# Per-step link counters a series row may carry (batch: services.runner.link; service: the world), and colours.
+LINK_KEYS = {"connected": "tab:blue", "ul_granted": "tab:gray", "ul_ok": "tab:green", "dl_granted": "tab:olive",
+             "dl_ok": "tab:cyan", "attempted": "tab:gray", "delivered": "tab:green", "lost_fbl": "tab:red",
+             "lost_deadline": "tab:orange", "missing_intents": "tab:purple"}
 
 CONTROLLER_STYLE = {"local-astar": ("tab:gray", "o"), "odrm-astar": ("tab:blue", "s"), "pibt": ("tab:green", "^"),
                     "reserve-astar": ("tab:orange", "D"), "hybrid": ("tab:red", "*"), "local-gru": ("tab:purple", "v")}
@@ -25,7 +29,8 @@ def _png(fig) -> bytes:
 
 def experiment_plot(exp: dict, series: list[dict]) -> bytes:
     with _lock:
-        has_packets = any(r.get("attempted") for r in series)
+        keys = [k for k in LINK_KEYS if any(r.get(k) for r in series)]
+        has_packets = bool(keys)
         fig = _figure(7, 4.5 if has_packets else 3.2)
         axs = fig.subplots(2 if has_packets else 1, 1, sharex=True, squeeze=False)[:, 0]
         t = [r["t"] + 1 for r in series]
@@ -36,10 +41,9 @@ def experiment_plot(exp: dict, series: list[dict]) -> bytes:
                          f"{cfg.get('controller')}  r_ch={cfg.get('rch')}", fontsize=9)
         axs[0].grid(alpha=0.3)
         if has_packets:
-            for k, col in (("attempted", "tab:gray"), ("delivered", "tab:green"), ("lost_fbl", "tab:red"),
-                           ("lost_deadline", "tab:orange")):
-                axs[1].plot(t, [r.get(k, 0) for r in series], label=k, color=col, lw=1)
-            axs[1].set_ylabel("packets / step")
+            for k in keys:
+                axs[1].plot(t, [r.get(k, 0) or 0 for r in series], label=k, color=LINK_KEYS[k], lw=1)
+            axs[1].set_ylabel("per step")
             axs[1].legend(fontsize=7, ncol=4)
             axs[1].grid(alpha=0.3)
         axs[-1].set_xlabel("step")

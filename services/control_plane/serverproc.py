@@ -45,6 +45,8 @@ class ServerProcess:
         return self.proc.pid
 
     def start(self, timeout: float = 30.0) -> "ServerProcess":
+        if self.proc is not None and self.proc.poll() is None:
+            raise RuntimeError("this control plane is already running")
         cmd = [sys.executable, "-m", "services.control_plane", "--port", str(self.port), "--data-dir",
                str(self.data_dir), "--max-parallel", str(self.max_parallel)]
         if self.maps_dir:
@@ -97,7 +99,7 @@ class ServerProcess:
         self._log.close()
 
     def __enter__(self) -> "ServerProcess":
-        return self.start()
+        return self if self.proc is not None and self.proc.poll() is None else self.start()
 
     def __exit__(self, *exc) -> None:
         self.stop()

@@ -275,7 +275,8 @@ class Store:
         now = time.time()
         with self._write() as c:
             eid = c.execute(select(experiments.c.id).where(experiments.c.status == "queued")
-                            .order_by(experiments.c.created_at, experiments.c.id).limit(1)).scalar()
+                            .order_by(experiments.c.created_at, experiments.c.cell, experiments.c.id)
+                            .limit(1)).scalar()
             if eid is None:
                 return None
             c.execute(update(experiments).where(experiments.c.id == eid)

@@ -38,6 +38,7 @@ class Worker:
         self.stop = threading.Event()
         self.parent_gone = False
         self.packets: dict[str, int] = {}
+        self.stop_error: str | None = None
         self.grid = None
 
     # -- stop sources ------------------------------------------------------------------------
@@ -116,9 +117,16 @@ class Worker:
         else:
             status = "completed"
         summary.pop("_completed_all", None)
-        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        if summary.pop("_no_summary", False):
+            summary = None
+        else:
+            (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         note = "parent gone" if self.parent_gone else None
-        self.store.finish(self.eid, status, summary=summary, note=note)
+        error = self.stop_error
+        if status == "interrupted":
+            error = ("the control plane went away during the run" if self.parent_gone
+                     else "the control plane shut down during the run")
+        self.store.finish(self.eid, status, summary=summary, note=note, error=error)
         return 0
 
     def _run_batch(self, cfg) -> dict:
@@ -157,7 +165,16 @@ class Worker:
                 return
             self.on_service_step(msg, state)
 
-        s = run_service(cfg, progress=False, on_step=on_step, stop=self.stop, run_dir=self.run_dir)
+        try:
+            s = run_service(cfg, progress=False, on_step=on_step, stop=self.stop, run_dir=self.run_dir)
+        except Exception as e:
+            if not self.stop.is_set():
+                raise
+            # Stopped, but the service did not hand back a final summary: what it recorded per step
+            # stays in the store (the metrics endpoint builds a partial summary from it).
+            traceback.print_exc()
+            self.stop_error = f"no final summary from the service run after the stop ({type(e).__name__}: {e})"
+            return {"_completed_all": False, "_no_summary": True}
         s = dict(s)
         s.pop("series", None)  # the per-step rows are in the store already
         s["_completed_all"] = state["t"] >= cfg.steps and not s.get("stopped")

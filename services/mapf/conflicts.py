@@ -114,3 +114,19 @@ def in_windows(width: int, centers: np.ndarray, cells: np.ndarray, window: int =
     r, c = np.divmod(np.asarray(cells, np.int64), width)
     hit = (np.abs(r[:, None] - cr[None, :]) <= half) & (np.abs(c[:, None] - cc[None, :]) <= half)
     return hit.any(axis=1)
+
+
+def believed_unique(pos: np.ndarray, last_seen: np.ndarray | None = None) -> np.ndarray:
+    """(N,) bool: agents with a known position, keeping, where stale beliefs put two agents in one
+    cell, only the most recently reported one (ties: the lowest id)."""
+    pos = np.asarray(pos, np.int64)
+    known = pos >= 0
+    idx = np.flatnonzero(known)
+    if len(idx) < 2:
+        return known
+    seen = np.zeros(len(pos), np.int64) if last_seen is None else np.asarray(last_seen, np.int64)
+    order = idx[np.lexsort((idx, -seen[idx]))]
+    _, first = np.unique(pos[order], return_index=True)
+    out = np.zeros(len(pos), bool)
+    out[order[first]] = True
+    return out

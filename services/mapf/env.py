@@ -23,16 +23,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .grid import Grid, MapError
+from .grid import ConfigError, Grid, MapError
 from .heuristics import DistanceCache
 from .kernel import EVENT_NAMES, WAIT_NAMES, actions_valid, step_all
 from .movingai import ScenEntry
 from .controller import Observation
 from .observe import PaddedMaps, observe_all
-
-
-class ConfigError(ValueError):
-    """An invalid environment setting; the message names the field."""
 
 
 @dataclass

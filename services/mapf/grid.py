@@ -23,6 +23,10 @@ class MapError(ValueError):
     """A map or scenario that cannot be used; the message names the file (and line)."""
 
 
+class ConfigError(ValueError):
+    """An invalid setting; the message starts with the field's name."""
+
+
 @dataclass(eq=False)
 class Grid:
     """A 4-connected grid map. ``obstacles[r, c]`` is True for a blocked cell."""
@@ -95,9 +99,31 @@ def _neighbor_table(obs: np.ndarray) -> np.ndarray:
 
 
 def _components(obs: np.ndarray, nbr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    from scipy.ndimage import label
-
-    lab, n = label(~obs, structure=[[0, 1, 0], [1, 1, 1], [0, 1, 0]])
-    lab = lab.ravel().astype(np.int64) - 1  # -1 for obstacles
-    sizes = np.bincount(lab[lab >= 0], minlength=n).astype(np.int64)
-    return lab, sizes
+    """4-connected components in pure NumPy (min-label hooking + pointer jumping), so the edge
+    runtime needs neither scipy nor a JIT. Labels are numbered in order of their smallest cell."""
+    size = nbr.shape[0]
+    free = ~obs.ravel()
+    lab = np.where(free, np.arange(size), -1).astype(np.int64)
+    src = np.repeat(np.arange(size), 4)
+    dst = nbr[:, 1:].ravel()
+    keep = dst >= 0
+    src, dst = src[keep], dst[keep]
+    while True:
+        m = np.minimum(lab[src], lab[dst])
+        new = lab.copy()
+        np.minimum.at(new, src, m)
+        np.minimum.at(new, lab[src], m)  # hook the root, not just the cell
+        fcells = np.flatnonzero(free)
+        while True:  # pointer jumping to the roots
+            jumped = new[new[fcells]]
+            if np.array_equal(jumped, new[fcells]):
+                break
+            new[fcells] = jumped
+        if np.array_equal(new, lab):
+            break
+        lab = new
+    roots, dense = np.unique(lab[free], return_inverse=True)
+    out = np.full(size, -1, np.int64)
+    out[free] = dense
+    sizes = np.bincount(dense, minlength=len(roots)).astype(np.int64)
+    return out, sizes

@@ -1,7 +1,7 @@
 """Shortest-path distance fields on the 4-connected grid, cached per goal cell.
 
 A field ``d[c]`` is the number of moves from cell ``c`` to the goal (``UNREACHABLE`` for
-obstacles and other components). Fields are computed by a compiled BFS from the goal
+obstacles and other components). Fields are computed by a BFS from the goal (compiled; or NumPy on the edge)
 (the graph is undirected, so one BFS serves every start: an exact A* heuristic and the
 path itself at once) and kept in a bounded LRU cache, so lifelong reassignment costs one
 BFS per new goal, not a recomputation of the world.
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from collections import OrderedDict
 
-import numba as nb
 import numpy as np
 
 from .grid import Grid
@@ -18,25 +17,32 @@ from .grid import Grid
 UNREACHABLE = np.int32(2**30)
 
 
-@nb.njit(cache=True, nogil=True)
 def bfs_field(neighbors: np.ndarray, goal: int, out: np.ndarray) -> None:
-    out[:] = 2**30
+    """Compiled BFS (numba, loaded on first use)."""
+    from ._bfs_jit import bfs_field_jit
+
+    bfs_field_jit(neighbors, goal, out)
+
+
+def bfs_field_numpy(neighbors: np.ndarray, goal: int, out: np.ndarray) -> None:
+    """The same BFS, layer by layer in NumPy: no JIT, for the edge runtime (small on-board
+    computers; the edge process stays far below numba's memory footprint)."""
+    out[:] = UNREACHABLE
     if neighbors[goal, 0] < 0:
         return
-    queue = np.empty(out.shape[0], dtype=np.int64)
-    head, tail = 0, 1
-    queue[0] = goal
     out[goal] = 0
-    while head < tail:
-        c = queue[head]
-        head += 1
-        d = out[c] + 1
-        for a in range(1, 5):
-            n = neighbors[c, a]
-            if n >= 0 and out[n] > d:
-                out[n] = d
-                queue[tail] = n
-                tail += 1
+    frontier = np.array([goal], np.int64)
+    d = 0
+    while frontier.size:
+        d += 1
+        nxt = neighbors[frontier, 1:].ravel()
+        nxt = nxt[nxt >= 0]
+        nxt = nxt[out[nxt] == UNREACHABLE]
+        if not nxt.size:
+            break
+        nxt = np.unique(nxt)
+        out[nxt] = d
+        frontier = nxt
 
 
 class DistanceCache:
@@ -46,12 +52,13 @@ class DistanceCache:
     about 500 of them stay resident; small maps keep thousands.
     """
 
-    def __init__(self, grid: Grid, max_bytes: int = 128 * 2**20):
+    def __init__(self, grid: Grid, max_bytes: int = 128 * 2**20, compiled: bool = True):
         self.grid = grid
         self._nbr = grid.neighbors
         self._fields: OrderedDict[int, np.ndarray] = OrderedDict()
-        self.max_fields = max(64, max_bytes // (4 * grid.size))
+        self.max_fields = max(8, max_bytes // (4 * grid.size))
         self.computed = 0  # number of BFS runs (for benchmarks and tests)
+        self._bfs = bfs_field if compiled else bfs_field_numpy
 
     def field(self, goal: int) -> np.ndarray:
         goal = int(goal)
@@ -60,7 +67,7 @@ class DistanceCache:
             self._fields.move_to_end(goal)
             return f
         f = np.empty(self.grid.size, dtype=np.int32)
-        bfs_field(self._nbr, goal, f)
+        self._bfs(self._nbr, goal, f)
         self.computed += 1
         self._fields[goal] = f
         if len(self._fields) > self.max_fields:

@@ -60,6 +60,9 @@ class _Timeout(Exception):
     pass
 
 
+_graveyard: list = []  # the last solve's planners, freed when the next solve starts
+
+
 @dataclass
 class OdrmResult:
     """What a solve produced.
@@ -71,11 +74,14 @@ class OdrmResult:
 
     status: str
     paths: list[list[int]] | None  # per agent, cells at t = 0..T
-    cost: float  # g of the returned plan plus its exact tail (cost-to-go); inf without a plan
+    # cost of the returned plan's steps plus its tail: 0 at the goals, the exact cost-to-go of the
+    # individual shortest paths at the horizon, the heuristic for a partial plan; inf without a plan
+    cost: float
     expansions: int
     elapsed_s: float
     max_group: int = 0  # size of the largest collision group formed
     subplanners: int = 0
+    horizon: int | None = None  # the window W the plan was made for
 
     @property
     def timed_out(self) -> bool:
@@ -89,7 +95,7 @@ class OdrmResult:
 
 
 class _Node:
-    __slots__ = ("key", "pos", "t", "g", "parent", "colset", "back", "sid", "ver", "fwd", "ctg", "h")
+    __slots__ = ("key", "pos", "t", "g", "parent", "colset", "back", "sid", "ver", "fwd", "ctg", "h", "where")
 
     def __init__(self, key: tuple, pos: tuple, t: int, h: int):
         self.key = key
@@ -106,6 +112,7 @@ class _Node:
         self.ver = 0  # bumped whenever the node is (re)queued, stale heap entries are skipped
         self.fwd = None  # cached policy: next node on a solved path (sub-planners)
         self.ctg = 0.0  # cost-to-go along the cached path
+        self.where = None  # cell -> agent index, built on the first operator-decomposition expansion
 
 
 def merge_colsets(cs: tuple, add) -> tuple:
@@ -183,6 +190,10 @@ class _Ctx:
 
     def check_time(self) -> None:
         self.expansions += 1
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            raise _Timeout()
+
+    def check_deadline(self) -> None:
         if self.deadline is not None and time.perf_counter() > self.deadline:
             raise _Timeout()
 
@@ -334,7 +345,7 @@ class _Planner:
             cs = n.colset
             if cs and cs[0] == nodes_full:
                 # operator decomposition over the whole group: first agent's moves
-                self._expand_od((n, 0, (), n.g, n.h), heap, sid, top)
+                self._expand_od((n, 0, (-1,) * self.k, n.g, n.h, 0), heap, sid, top)
                 continue
             # single limited neighbour: policies, sub-planner joint policies for groups
             new = [0] * self.k
@@ -390,10 +401,12 @@ class _Planner:
     def _backprop(self, n: _Node, cs: tuple, heap, sid) -> None:
         stack = [(n, cs)]
         eps = self.ctx.eps
+        ctx = self.ctx
         while stack:
             v, c = stack.pop()
             if colset_subset(c, v.colset):
                 continue
+            ctx.check_deadline()
             v.colset = merge_colsets(v.colset, c)
             for g in v.colset:
                 k = g.bit_count()
@@ -408,31 +421,40 @@ class _Planner:
                     stack.append((nodes[w], v.colset))
 
     def _expand_od(self, item: tuple, heap, sid, top) -> None:
-        """Operator decomposition: assign agent j's move; (root, j, prefix, g, h)."""
-        root, j, prefix, g, h = item
+        """Operator decomposition: assign one more agent's move.
+
+        item = (root, assigned mask, new cells (-1 = unassigned), g, h, agent to assign). The order in
+        which agents are assigned may differ between branches (each complete joint move is still
+        generated exactly once): an agent whose cell was just taken by the previous assignment is
+        assigned next (it cannot stay, so a dead end shows at once, at its cause), otherwise the
+        unassigned agent with the lowest index.
+        """
+        root, amask, newpos, g, h, j = item
         if root.sid != sid:
             return
         ctx = self.ctx
         t = root.t + 1
-        o = root.pos[j]
+        rpos = root.pos
+        where = root.where
+        if where is None:
+            where = root.where = {c: i for i, c in enumerate(rpos)}
+        o = rpos[j]
         d = self.dist[j]
         goal = self.goal[j]
         ext = t <= ctx.t_ext
         if ext:
             ev, ee = ctx.ext_v[t], ctx.ext_e[t]
-        last = j + 1 == self.k
+        amask2 = amask | (1 << j)
+        full = (1 << self.k) - 1
+        last = amask2 == full
         eps = ctx.eps
         for c in ctx.moves[o]:
-            if c in prefix:
-                continue
+            if c in newpos:
+                continue  # vertex: taken by an agent already assigned
+            m = where.get(c) if c != o else None
             if c != o:
-                bad = False
-                for m, pc in enumerate(prefix):
-                    if pc == o and root.pos[m] == c:
-                        bad = True  # swap with an agent already assigned
-                        break
-                if bad:
-                    continue
+                if m is not None and (amask >> m) & 1 and newpos[m] == o:
+                    continue  # swap with an agent already assigned
                 if ext and (c in ev or (c, o) in ee):
                     continue
             dc = d[c]
@@ -440,27 +462,38 @@ class _Planner:
                 continue
             g2 = g + (0 if (c == o == goal) else 1)
             h2 = h - d[o] + dc
+            np2 = newpos[:j] + (c,) + newpos[j + 1:]
             if last:
-                new = prefix + (c,)
-                self._relax(root, new, t, [], heap, sid, top, cost=g2 - root.g)
+                self._relax(root, np2, t, [], heap, sid, top, cost=g2 - root.g)
+                continue
+            if m is not None and not (amask2 >> m) & 1:
+                nxt = m  # displaced: it must move, assign it now
             else:
-                heapq.heappush(heap, (g2 + eps * h2, h2, next(ctx.counter), (root, j + 1, prefix + (c,), g2, h2),
-                                      root.ver))
+                rest = ~amask2 & full
+                nxt = (rest & -rest).bit_length() - 1
+            heapq.heappush(heap, (g2 + eps * h2, h2, next(ctx.counter), (root, amask2, np2, g2, h2, nxt), root.ver))
 
     def _finish(self, n: _Node, tail: float) -> None:
-        total = n.g + tail
         path = []
         v = n
         while v is not None:
             path.append(v)
             v = v.parent
         path.reverse()
-        self.solution = (path, total)
+        # Cost from the path itself: with an inflated heuristic a node may be re-opened with a lower g
+        # after its descendants were generated, so n.g can overestimate the path's cost.
+        ctg = [0.0] * len(path)
+        acc = float(tail)
+        ctg[-1] = acc
+        for q in range(len(path) - 2, -1, -1):
+            acc += self.step_cost(path[q].pos, path[q + 1].pos)
+            ctg[q] = acc
+        self.solution = (path, ctg[0])
         # cache the policy along the path (valid for this group's own sub-problem)
-        for a, b in zip(path, path[1:]):
+        for q, (a, b) in enumerate(zip(path, path[1:])):
             if a.fwd is None:
                 a.fwd = b
-                a.ctg = total - a.g
+                a.ctg = ctg[q]
 
 
 def solve(moves, dists: Sequence, starts: Sequence[int], goals: Sequence[int], ext: Sequence[Sequence[int]] = (),
@@ -477,6 +510,7 @@ def solve(moves, dists: Sequence, starts: Sequence[int], goals: Sequence[int], e
     t_start = time.perf_counter()
     if budget_s is not None:
         deadline = t_start + budget_s if deadline is None else min(deadline, t_start + budget_s)
+    _graveyard.clear()  # free the previous solve's search graph now, inside this solve's budget
     if epsilon < 1.0:
         raise ValueError("epsilon must be >= 1")
     k = len(starts)
@@ -500,7 +534,10 @@ def solve(moves, dists: Sequence, starts: Sequence[int], goals: Sequence[int], e
     try:
         return _run(ctx, top, starts, k, t_start)
     finally:
-        ctx.planners.clear()  # the only reference cycle (planner <-> context)
+        # Break the only reference cycle (planner <-> context) and keep the graph until the next solve
+        # starts: freeing a large graph takes a while, and that time belongs to no step's answer.
+        _graveyard.append(ctx.planners)
+        ctx.planners = {}
         if gc_was:
             gc.enable()
 
@@ -517,16 +554,18 @@ def _run(ctx: _Ctx, top: "_Planner", starts: tuple, k: int, t_start: float) -> O
             cost = top.step_cost(starts, step) + sum(d[c] for d, c in zip(top.dist, step))
             return OdrmResult("partial", [[a, b] for a, b in zip(starts, step)], float(cost), ctx.expansions, el,
                               ctx.max_group, len(ctx.planners) - 1)
-        el = time.perf_counter() - t_start
-        (cost, _), n = top.best
+        n = top.best[1]
         path = []
         v = n
         while v is not None:
             path.append(v.pos)
             v = v.parent
         path.reverse()
+        tl = top.tail(n)
+        cost = sum(top.step_cost(a, b) for a, b in zip(path, path[1:])) + (tl if tl is not None else n.h)
         paths = [[p[i] for p in path] for i in range(k)]
-        return OdrmResult("partial", paths, cost, ctx.expansions, el, ctx.max_group, len(ctx.planners) - 1)
+        el = time.perf_counter() - t_start
+        return OdrmResult("partial", paths, float(cost), ctx.expansions, el, ctx.max_group, len(ctx.planners) - 1)
     el = time.perf_counter() - t_start
     if not ok:
         return OdrmResult("infeasible", None, INF, ctx.expansions, el, ctx.max_group, len(ctx.planners) - 1)
@@ -652,3 +691,27 @@ def plan_conflicts(paths: Sequence[Sequence[int]], ext: Sequence[Sequence[int]] 
                 if at(p, t) == q[t] or (at(p, t) == q[t - 1] and q[t] == at(p, t - 1)):
                     out.append(("ext", t, i, e))
     return out
+
+
+def solve_deepening(moves, dists: Sequence, starts: Sequence[int], goals: Sequence[int],
+                    ext: Sequence[Sequence[int]] = (), horizon: int = 4, epsilon: float = 1.0,
+                    deadline: float | None = None, budget_s: float | None = None) -> OdrmResult:
+    """Anytime over the horizon: solve windows W = 1, 2, ..., ``horizon`` in turn within one budget and
+    return the deepest one solved (or, if even W = 1 was cut short, its partial plan). ``horizon`` on
+    the result's ``horizon`` attribute says which window it is."""
+    t_start = time.perf_counter()
+    if budget_s is not None:
+        deadline = t_start + budget_s if deadline is None else min(deadline, t_start + budget_s)
+    best = None
+    expansions = 0
+    for w in range(1, int(horizon) + 1):
+        r = solve(moves, dists, starts, goals, ext, horizon=w, epsilon=epsilon, deadline=deadline)
+        expansions += r.expansions
+        if r.status == "solved" or best is None:
+            best = r
+            best.horizon = w
+        if r.status != "solved":
+            break
+    best.expansions = expansions
+    best.elapsed_s = time.perf_counter() - t_start
+    return best

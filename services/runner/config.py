@@ -9,7 +9,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from services.mapf.env import ConfigError
+from services.mapf.grid import ConfigError
 
 MODES = ("batch", "service")
 CHANNELS = ("fbl", "ideal")

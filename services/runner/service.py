@@ -49,7 +49,13 @@ class Launch:
     """One running service-mode experiment (processes, router, recorder)."""
 
     def __init__(self, cfg: RunConfig, run_dir: str | Path | None = None, run_id: str | None = None,
-                 endpoint: str | None = None, env: dict | None = None):
+                 endpoint: str | None = None, env: dict | None = None,
+                 wrap: Callable[[str], list[str]] | None = None, bus_config: str | None = None,
+                 child_endpoint: str | None = None):
+        """``endpoint``: an external router to use instead of the embedded one; ``child_endpoint``:
+        the endpoint children connect to when it differs (e.g. across network namespaces);
+        ``wrap(name)``: a command prefix per process (e.g. ``["ip", "netns", "exec", "ns1"]``);
+        ``bus_config``: a zenoh JSON5 file (TLS, access control) every child and the launcher use."""
         self.cfg = cfg.validate()
         self.run_id = run_id or uuid.uuid4().hex[:12]
         self.keys = Keys(self.run_id)
@@ -61,12 +67,20 @@ class Launch:
         self.router = None
         self.endpoint = endpoint
         self._env = env
+        self._wrap = wrap
+        self.bus_config = bus_config
+        self.child_endpoint = child_endpoint
         (self.run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
 
     # ------------------------------------------------------------------ processes
-    def _spawn(self, role: str, name: str, extra: list[str]) -> None:
-        cmd = [sys.executable, "-m", "services.cli", role, "--endpoint", self.endpoint, "--run-id", self.run_id,
-               "--config", str(self.run_dir / "config.json"), *extra]
+    def _spawn(self, role: str, name: str, extra: list[str], cmd: list[str] | None = None) -> None:
+        if cmd is None:
+            cmd = [sys.executable, "-m", "services.cli", role, "--endpoint", self.child_endpoint or self.endpoint,
+                   "--run-id", self.run_id, "--config", str(self.run_dir / "config.json"), *extra]
+            if self.bus_config:
+                cmd += ["--bus-config", self.bus_config]
+        if self._wrap is not None:
+            cmd = [*self._wrap(name), *cmd]
         log = open(self.run_dir / f"{name.replace('/', '-')}.log", "ab")
         env = dict(os.environ if self._env is None else self._env)
         env.setdefault("PYTHONUNBUFFERED", "1")
@@ -77,8 +91,12 @@ class Launch:
         log.close()
 
     def start_edge(self, k: int) -> None:
+        from services.cli.service import edge_argv
+
         r = edge_partition(self.cfg.agents, self.cfg.edge_processes)[k]
-        self._spawn("edge", f"edge/{k}", ["--edge-index", str(k), "--agents", f"{r.start}-{r.stop - 1}"])
+        argv = edge_argv(self.cfg, str(self.run_dir / "config.json"), self.child_endpoint or self.endpoint,
+                         self.run_id, k, f"{r.start}-{r.stop - 1}", self.bus_config)
+        self._spawn("edge", f"edge/{k}", [], [sys.executable, "-m", "edge_agent", *argv])
 
     def start_cloud(self) -> None:
         self._spawn("cloud", "cloud", [])
@@ -94,7 +112,7 @@ class Launch:
             self.router, self.endpoint = open_router()
         from services.bus.session import client
 
-        self.session = self.router if self.router is not None else client(self.endpoint)
+        self.session = self.router if self.router is not None else client(self.endpoint, self.bus_config)
         self.node = Node(self.session, self.keys, "launcher")
         self.node.watch_alive()
         self._spawn("world", "world", [])
@@ -151,13 +169,13 @@ class Launch:
 
 def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None = None,
                 stop: threading.Event | None = None, run_dir: str | Path | None = None,
-                faults: Callable[["Launch", int], None] | None = None) -> dict:
+                faults: Callable[["Launch", int], None] | None = None, **launch_kwargs) -> dict:
     """Run one service-mode experiment to the end; returns the same summary as batch mode plus
     ``latency``, ``deadline_misses`` and ``packets.lost_deadline``. ``faults(launch, t)`` is
     called after each step (tests inject process kills there)."""
     from services.runner.recording import BusRecorder
 
-    launch = Launch(cfg, run_dir)
+    launch = Launch(cfg, run_dir, **launch_kwargs)
     t_start = time.perf_counter()
     launch.start()
     rec_path = cfg.record or str(launch.run_dir / "recording.mcap")

@@ -1,12 +1,13 @@
 """``/experiments``: submit, list, show, metrics, stop, delete, recording, plot."""
 from __future__ import annotations
 
+import math
 import shutil
 from typing import Optional
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 
 from ..models import ExperimentConfig, ExperimentList, ExperimentOut, Status, StopOut
 from ..store import TERMINAL
@@ -100,7 +101,18 @@ def metrics(eid: str, request: Request, after_t: int = Query(-1, ge=-1, le=10**9
     out = dict(summary)
     out.update({"id": eid, "status": exp["status"], "final": exp["status"] == "completed",
                 "progress": exp_dict(exp)["progress"], "series": series})
-    return JSONResponse(out)
+    return JSONResponse(finite(out))
+
+
+def finite(obj):
+    """JSON has no NaN/Infinity: such values (e.g. an undefined rate) become null."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [finite(v) for v in obj]
+    return obj
 
 
 @router.post("/{eid}/stop", response_model=StopOut, dependencies=[Depends(require_token)],
@@ -148,7 +160,21 @@ def recording(eid: str, request: Request):
     path = c.settings.data_dir / eid / "recording.mcap"
     if not path.is_file():
         raise HTTPException(404, f"experiment {eid} has no recording (yet)")
-    return FileResponse(path, media_type="application/octet-stream", filename=f"{eid}.mcap")
+    size = path.stat().st_size  # a running experiment's file grows: serve what exists now
+
+    def chunks(n: int = 1 << 16):
+        left = size
+        with open(path, "rb") as f:
+            while left > 0:
+                b = f.read(min(n, left))
+                if not b:
+                    break
+                left -= len(b)
+                yield b
+
+    return StreamingResponse(chunks(), media_type="application/octet-stream",
+                             headers={"Content-Length": str(size),
+                                      "Content-Disposition": f'attachment; filename="{eid}.mcap"'})
 
 
 @router.get("/{eid}/plot.png", responses={**R404, 200: {"content": {"image/png": {}}}}, response_class=Response,

@@ -14,7 +14,7 @@ from fastapi.responses import JSONResponse
 from ..models import SweepIn, SweepList, SweepOut
 from ..store import TERMINAL
 from . import ERR, R401, R404, R422, cp, not_found, require_token
-from .experiments import _remove_run_dir
+from .experiments import _remove_run_dir, finite
 
 router = APIRouter(prefix="/sweeps", tags=["sweeps"])
 # Config values every cell reports (the plot's x axis, lines and panels), grid axes or not.
@@ -100,7 +100,7 @@ def get_sweep(sid: str, request: Request):
     s = store.get_sweep(sid)
     if s is None:
         raise not_found("sweep", sid)
-    return JSONResponse(aggregate(s, store.sweep_cells(sid)))
+    return JSONResponse(finite(aggregate(s, store.sweep_cells(sid))))
 
 
 @router.get("/{sid}/plot.png", responses={**R404, 200: {"content": {"image/png": {}}}}, response_class=Response,

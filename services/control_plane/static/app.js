@@ -192,8 +192,10 @@ function onState(d) {
   const f = d.frame;
   if (f) {
     const p = f.packets || {};
-    $("#live-packets").textContent = p.attempted !== undefined
-      ? `${p.delivered || 0}/${p.attempted || 0} delivered, ${p.lost_fbl || 0} FBL, ${p.lost_deadline || 0} late` : "none";
+    let txt = "none";
+    if (p.ul_granted !== undefined) txt = `UL ${p.ul_ok || 0}/${p.ul_granted} · DL ${p.dl_ok || 0}/${p.dl_granted || 0}`;
+    else if (p.attempted !== undefined) txt = `${p.delivered || 0}/${p.attempted} delivered, ${p.lost_fbl || 0} FBL, ${p.lost_deadline || 0} late`;
+    $("#live-packets").textContent = txt;
     $("#live-connected").textContent = f.connected ? `${f.connected.length}/${f.positions.length}` : "n/a";
     drawFrame(f);
   }

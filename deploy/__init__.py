@@ -1,0 +1,1 @@
+"""Multi-host deployment: network-namespace topologies, TLS/ACL bus profiles, router restarts."""

@@ -1,0 +1,87 @@
+"""``python -m edge_agent``: the edge process's own light entry point.
+
+It parses only what an edge needs and imports only the ground floor (bus, map, NumPy
+controllers): no JIT, no scipy, no web stack, so an edge process stays small (the launcher and
+``cdc edge`` both start edges through here).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import signal
+import sys
+from pathlib import Path
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m edge_agent", description="CDC-MAPF edge process")
+    p.add_argument("--endpoint", required=True)
+    p.add_argument("--run-id", required=True)
+    p.add_argument("--config", required=True, help="resolved run config (JSON): map, maps_dir, seed, agents")
+    p.add_argument("--edge-index", type=int, required=True)
+    p.add_argument("--agents", required=True, help="agent ids hosted, e.g. 0-15")
+    p.add_argument("--local", required=True, help="local controller class, module:Class")
+    p.add_argument("--cloud-mode", choices=["none", "override", "residual"], default="none")
+    p.add_argument("--tpkt", type=float, required=True)
+    p.add_argument("--air-s", type=float, default=1e-3)
+    p.add_argument("--lockstep", action="store_true")
+    p.add_argument("--bus-config", default=None)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    from services.bus.keys import Keys, parse_agent_range
+    from services.bus.node import Node
+    from services.bus.session import BusConfig, open_session
+    from services.bus.timing import StepTiming
+    from services.mapf.maps import resolve_map
+
+    from .process import run_edge
+
+    try:
+        cfg = json.loads(Path(args.config).read_text())
+        agents = parse_agent_range(args.agents)
+        if agents.stop > int(cfg["agents"]):
+            raise ValueError(f"--agents: {args.agents} outside 0-{int(cfg['agents']) - 1}")
+        grid = resolve_map(cfg["map"], cfg.get("maps_dir"))
+        mod, cls = args.local.split(":")
+        controller = getattr(importlib.import_module(mod), cls)()
+    except (ValueError, OSError, KeyError, ImportError, AttributeError) as e:
+        print(f"edge: error: {e}", file=sys.stderr)
+        return 2
+    timing = StepTiming(tpkt=args.tpkt, lockstep=args.lockstep, air_s=args.air_s)
+    session = open_session(BusConfig(mode="client", connect=[args.endpoint], config_file=args.bus_config))
+    node = Node(session, Keys(args.run_id), "edge")
+
+    def on_term(signum, frame):
+        raise SystemExit(0)
+
+    signal.signal(signal.SIGTERM, on_term)
+    stats: dict = {}
+    try:
+        stats = run_edge(node, args.edge_index, agents, controller, grid, int(cfg["seed"]), timing,
+                         has_cloud=args.cloud_mode != "none", cloud_mode=args.cloud_mode)
+    finally:
+        try:
+            node.publish(node.keys.metrics, "metrics", t=-1, source=f"edge/{args.edge_index}", final=True,
+                         stats=_lite(stats))
+        finally:
+            node.close()
+            session.close()
+    return 0
+
+
+def _lite(stats: dict) -> dict:
+    """Final report: per-step samples only for DL latency (the launcher aggregates those)."""
+    out = {}
+    for k, v in stats.items():
+        if isinstance(v, list) and k != "dl_latency_s":
+            v = {"n": len(v), "mean": (sum(v) / len(v)) if v else 0.0, "max": max(v) if v else 0.0}
+        out[k] = v
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())

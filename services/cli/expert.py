@@ -1,0 +1,151 @@
+"""``cdc expert``: record expert demonstrations for behaviour cloning.
+
+    cdc expert --controller odrm|pibt --map MAP --agents N --episodes E --out data.npz
+
+The expert is a cloud controller that sees every agent (a perfect channel at r_ch = 1: every
+agent's true position, every goal): ``odrm`` is ``odrm-astar`` (ODrM* in the conflict windows,
+A* elsewhere), ``pibt`` is ``pibt``. Each step every agent's egocentric observation is recorded
+with its legality mask and the expert's action, chosen by the very rule execution uses
+(``select_actions`` on the expert's logits under that mask), so a recorded action is always legal
+and is exactly the action the environment then executes. Episode ``e`` uses seed ``seed + e``.
+
+The ``.npz`` holds one row per (episode, step, agent):
+
+- ``fov`` (M, 3, F, F) float32, ``goal_vec`` (M, 2) float32, ``coords`` (M, 2) float32: the
+  observation (``services.mapf.controller.Observation``);
+- ``mask`` (M, 5) bool: the legality mask; ``action`` (M,) int64: the expert action (ACTIONS order);
+- ``agent`` (M,) int64, ``step`` (M,) int64, ``episode`` (M,) int64;
+- ``tnct`` (E,) int64 per episode, and ``meta``: a JSON string (map, controller, agents, steps,
+  seeds, fov, eps, tau_ms, actions).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+EXPERTS = {"odrm": "odrm-astar", "pibt": "pibt"}
+
+
+def record(controller: str, map_spec: str, agents: int, episodes: int, steps: int = 128, seed: int = 0,
+           fov: int = 7, eps: tuple = (0.05, 0.05, 0.0), tau_ms: float = 20.0, maps_dir: str | None = None,
+           scen: str | None = None, progress: bool = True) -> dict:
+    """Run the expert and return the demonstration arrays (see the module docstring)."""
+    from services.mapf.controller import CloudView, select_actions
+    from services.mapf.env import EnvConfig, LifelongEnv
+    from services.mapf.heuristics import DistanceCache
+    from services.mapf.maps import resolve_map
+    from services.mapf.movingai import read_scen
+    from services.runner.controllers import CONTROLLERS
+
+    if controller not in EXPERTS:
+        raise ValueError(f"--controller: must be one of {', '.join(EXPERTS)}, got {controller!r}")
+    name = EXPERTS[controller]
+    if name not in CONTROLLERS:
+        raise ValueError(f"--controller: {name} is not available")
+    if episodes < 1:
+        raise ValueError(f"--episodes: must be >= 1, got {episodes}")
+    grid = resolve_map(map_spec, maps_dir)
+    scen_entries = read_scen(scen, grid) if scen else None
+    spec = CONTROLLERS[name]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes * steps, desc=f"expert {controller}", unit="step", file=sys.stderr)
+    cols: dict[str, list] = {k: [] for k in ("fov", "goal_vec", "coords", "mask", "action", "agent", "step", "episode")}
+    tnct = []
+    try:
+        for e in range(episodes):
+            env = LifelongEnv(grid, EnvConfig(agents=agents, steps=steps, seed=seed + e, fov=fov, eps=eps),
+                              scen_entries)
+            cloud = spec.make_cloud(tau_ms=tau_ms)
+            cloud.reset(grid, agents, DistanceCache(grid), seed + e)
+            everyone = np.ones(agents, bool)
+            while not env.done:
+                obs = env.observe()
+                view = CloudView(env.t, obs.positions.copy(), np.full(agents, env.t, np.int64), obs.goals.copy(),
+                                 everyone.copy(), everyone.copy())
+                logits = cloud.plan(view)
+                actions = select_actions(logits, obs.mask, False)
+                cols["fov"].append(obs.fov)
+                cols["goal_vec"].append(obs.goal_vec)
+                cols["coords"].append(obs.coords)
+                cols["mask"].append(obs.mask)
+                cols["action"].append(actions)
+                cols["agent"].append(obs.agent_ids)
+                cols["step"].append(np.full(agents, env.t, np.int64))
+                cols["episode"].append(np.full(agents, e, np.int64))
+                env.step(actions)
+                if bar is not None:
+                    bar.update(1)
+            tnct.append(env.episode.completed)
+    finally:
+        if bar is not None:
+            bar.close()
+    out = {k: np.concatenate(v) for k, v in cols.items()}
+    out["action"] = out["action"].astype(np.int64)
+    out["tnct"] = np.asarray(tnct, np.int64)
+    from services.mapf.grid import ACTIONS
+
+    out["meta"] = np.array(json.dumps({
+        "map": grid.name, "controller": name, "expert": controller, "agents": agents, "steps": steps,
+        "episodes": episodes, "seeds": [seed + e for e in range(episodes)], "fov": fov, "eps": list(eps),
+        "tau_ms": tau_ms, "actions": list(ACTIONS), "scen": scen,
+    }))
+    return out
+
+
+def save(path: str, data: dict) -> None:
+    p = Path(path)
+    if p.suffix != ".npz":
+        raise ValueError(f"--out: expected a .npz path, got {path!r}")
+    if not p.parent.exists():
+        raise ValueError(f"--out: directory {str(p.parent)!r} does not exist")
+    tmp = p.with_name(p.name + ".part.npz")
+    np.savez_compressed(tmp, **data)
+    os.replace(tmp, p)
+
+
+def cmd_expert(args: argparse.Namespace) -> int:
+    if args.agents <= 0:
+        raise ValueError(f"--agents: must be a positive integer, got {args.agents}")
+    if args.steps < 1:
+        raise ValueError(f"--steps: must be >= 1, got {args.steps}")
+    if args.tau_ms <= 0:
+        raise ValueError(f"--tau-ms: must be positive, got {args.tau_ms}")
+    data = record(args.controller, args.map, args.agents, args.episodes, args.steps, args.seed, args.fov,
+                  (args.eps_stay, args.eps_side, args.eps_back), args.tau_ms, args.maps_dir, args.scen,
+                  progress=not args.quiet)
+    save(args.out, data)
+    t = data["tnct"]
+    print(f"wrote {args.out}: {len(data['action'])} samples ({args.episodes} episodes x {args.steps} steps x "
+          f"{args.agents} agents), expert TNCT mean {t.mean():.1f}")
+    return 0
+
+
+def register(sub) -> None:
+    from services.runner.config import DEFAULT_MAP, RunConfig
+
+    d = RunConfig()
+    p = sub.add_parser("expert", help="record expert demonstrations (observation, mask, action) for behaviour cloning")
+    p.add_argument("--controller", required=True, choices=sorted(EXPERTS), help="the expert: odrm or pibt")
+    p.add_argument("--map", default=DEFAULT_MAP, help="path, MovingAI name, or gen:KIND:HxW:... spec")
+    p.add_argument("--maps-dir", default=None)
+    p.add_argument("--scen", default=None, help="MovingAI .scen task list")
+    p.add_argument("--agents", type=int, default=d.agents)
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--steps", type=int, default=d.steps, help="horizon H per episode")
+    p.add_argument("--seed", type=int, default=d.seed, help="episode e uses seed + e")
+    p.add_argument("--fov", type=int, default=d.fov)
+    p.add_argument("--eps-stay", type=float, default=d.eps_stay)
+    p.add_argument("--eps-side", type=float, default=d.eps_side)
+    p.add_argument("--eps-back", type=float, default=d.eps_back)
+    p.add_argument("--tau-ms", type=float, default=d.tau_ms, help="ODrM* wall-clock budget per step")
+    p.add_argument("--out", required=True, metavar="PATH.npz")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_expert)
