@@ -91,7 +91,8 @@ class OdrmAStar:
     # ------------------------------------------------------------------ plan
     def plan(self, view: CloudView) -> np.ndarray:
         t0 = time.perf_counter()
-        deadline = t0 + self.tau_s
+        # the budget covers the whole call: keep a margin for turning the plan into logits
+        deadline = t0 + self.tau_s - min(1e-3, 0.05 * self.tau_s)
         n = self.n
         pos = np.asarray(view.positions, np.int64)
         goals = np.asarray(view.goals, np.int64)

@@ -12,7 +12,7 @@ from cloud_server.odrm_astar import OdrmAStar
 from cloud_server.pibt_controller import PibtController
 from cloud_server.reservation import ReservationPlanner
 from edge_agent.local_astar import LocalAStar
-from services.mapf.conflicts import predicted_conflicts, shortest_moves, step_conflicts
+from services.mapf.conflicts import believed_unique, predicted_conflicts, shortest_moves, step_conflicts
 from services.mapf.controller import CloudView, combine, select_actions
 from services.mapf.env import EnvConfig, LifelongEnv
 from services.mapf.heuristics import DistanceCache
@@ -76,6 +76,20 @@ def test_shortest_moves_and_conflicts():
     first = grid.neighbors[pos3, shortest_moves(grid.neighbors, d3, pos3)]
     assert len(predicted_conflicts(grid.neighbors, d3, pos3, first, lookahead=1)) == 0
     assert 2 in predicted_conflicts(grid.neighbors, d3, pos3, first, lookahead=2)
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+def test_stale_beliefs_sharing_a_cell_do_not_break_a_controller(name):
+    grid = random_map(12, 12, 0.0, seed=0)
+    ctl = CONTROLLERS[name](tau_ms=5.0)
+    ctl.reset(grid, 4, DistanceCache(grid), 0)
+    pos = np.array([13, 13, 40, -1], np.int64)  # agents 0 and 1 believed in one cell (one report is stale)
+    seen = np.array([3, 5, 5, -1], np.int64)
+    goals = np.array([100, 20, 70, 5], np.int64)
+    answer = np.array([True, True, True, True])
+    logits = ctl.plan(CloudView(6, pos, seen, goals, answer, answer))
+    assert logits.shape == (4, 5) and np.isfinite(logits).all()
+    assert believed_unique(pos, seen).tolist() == [False, True, True, False]
 
 
 def test_odrm_astar_plans_only_connected_agents_in_conflict_windows():

@@ -65,7 +65,7 @@ def test_pibt_step_has_no_conflict_among_the_agents_it_plans(seed, side, density
     unknown = rng.random(n) < 0.1
     pos_view = np.where(unknown & ~planned, -1, pos)
     fixed[unknown & ~planned] = -1
-    core = Pibt(grid, n, DistanceCache(grid), seed)
+    core = Pibt(grid, n, DistanceCache(grid), seed, samples=1 + seed % 3)
     nxt = core.step(pos_view, goals, planned, fixed, t=0).copy()
     _check_step(grid, pos_view, nxt, planned & (pos_view >= 0), fixed)
     # a second step from the resulting configuration (priorities advance)
@@ -83,7 +83,7 @@ def test_priority_inheritance_pushes_a_blocker_out_of_the_way():
     obs[0, :] = False
     obs[1, 3] = False
     g = Grid(obs)
-    core = Pibt(g, 2, DistanceCache(g), 0)
+    core = Pibt(g, 2, DistanceCache(g), 0, priority="elapsed", samples=1)
     core.offset[:] = [0.9, 0.1]
     pos = np.array([2, 3], np.int64)
     goals = np.array([5, 3], np.int64)
@@ -108,6 +108,35 @@ def test_lifelong_episode_never_needs_arbitration():
             info = env.step(a)
             assert not (info.events & 0b1111).any()  # no wall, vertex, swap or blocked event
         assert env.episode.completed > 0
+
+
+def test_plain_and_default_variants_both_complete_tasks():
+    grid = random_map(24, 24, 0.2, seed=5)
+    done = {}
+    for kw in ({"priority": "elapsed", "samples": 1}, {}):
+        env = LifelongEnv(grid, EnvConfig(agents=80, steps=48, seed=3, eps=(0.0, 0.0, 0.0)))
+        ctl = PibtController(**kw)
+        ctl.reset(grid, 80, DistanceCache(grid), 3)
+        one = np.ones(80, bool)
+        while not env.done:
+            obs = env.observe()
+            info = env.step(select_actions(ctl.plan(CloudView(env.t, obs.positions, np.full(80, env.t), obs.goals,
+                                                                  one, one)), obs.mask))
+            assert not (info.events & 0b1110).any()
+        done[kw.get("priority", "default")] = env.episode.completed
+        s = ctl.summary()["pibt"]
+        assert s["steps"] == 48 and s["plan_ms_mean"] > 0
+    assert min(done.values()) > 0
+
+
+def test_rejects_bad_options():
+    import pytest
+
+    grid = random_map(6, 6, 0.0, seed=0)
+    with pytest.raises(ValueError, match="priority"):
+        Pibt(grid, 2, DistanceCache(grid), priority="random")
+    with pytest.raises(ValueError, match="samples"):
+        Pibt(grid, 2, DistanceCache(grid), samples=0)
 
 
 def test_pibt_is_deterministic_for_a_seed():

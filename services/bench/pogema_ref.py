@@ -32,7 +32,7 @@ def load_pogema() -> tuple[ModuleType | None, str | None]:
     try:
         import pogema
     except ImportError as e:
-        return None, f"pogema is not installed (pip install 'cdc-mapf[bench]'): {e}"
+        return None, f"pogema is not installed (make setup installs it without its pins): {e}"
     except Exception as e:  # noqa: BLE001 - a broken optional dependency must not break the bench
         return None, f"pogema failed to import: {type(e).__name__}: {e}"
     finally:

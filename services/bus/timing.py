@@ -47,9 +47,15 @@ def remaining_s(deadline_ns: int | None, default: float = 0.05) -> float | None:
     return max(0.0, (deadline_ns - time.time_ns()) / 1e9)
 
 
+SPIN_S = 0.002
+
+
 def sleep_until(ns: int) -> None:
+    """Sleep, then spin the last ``SPIN_S``: a loaded 2-core box wakes a sleeper up to ~1 ms
+    late, which would be charged to every step's budget."""
     while True:
         d = (ns - time.time_ns()) / 1e9
         if d <= 0:
             return
-        time.sleep(min(d, 0.05))
+        if d > SPIN_S:
+            time.sleep(min(d - SPIN_S, 0.05))

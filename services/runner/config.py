@@ -59,6 +59,20 @@ class RunConfig:
             raise ConfigError(f"mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.controller not in CONTROLLERS:
             raise ConfigError(f"controller: unknown {self.controller!r} (known: {', '.join(sorted(CONTROLLERS))})")
+        from channel_emulator.schedulers import SCHEDULERS
+        from services.radio.config import RadioConfig
+
+        if self.scheduler not in SCHEDULERS:
+            raise ConfigError(f"scheduler: unknown {self.scheduler!r} (known: {', '.join(SCHEDULERS)})")
+        if not isinstance(self.radio, dict):
+            raise ConfigError("radio: must be an object of radio parameters")
+        unknown = sorted(set(self.radio) - set(RadioConfig.__dataclass_fields__))
+        if unknown:
+            raise ConfigError(f"radio.{unknown[0]}: unknown radio parameter")
+        try:
+            RadioConfig(**self.radio)
+        except TypeError as e:  # e.g. a list where a number belongs
+            raise ConfigError(f"radio: {e}") from None
         if self.channel not in CHANNELS:
             raise ConfigError(f"channel: must be one of {', '.join(CHANNELS)}, got {self.channel!r}")
         if not (0.0 <= float(self.rch) <= 1.0) or self.rch != self.rch:

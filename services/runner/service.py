@@ -193,7 +193,7 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
         while "world" not in finals:
             if stop is not None and stop.is_set():
                 launch.node.publish(launch.keys.control, "control", cmd="quit")
-                deadline = time.monotonic() + 5
+                deadline = time.monotonic() + 15
                 while "world" not in finals and time.monotonic() < deadline:
                     _drain(launch, finals, on_step, bar, recorder, timeout=0.1)
                 break
@@ -219,6 +219,9 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
             bar.close()
         launch.stop()
         recorder.close()
+    if "world" not in finals:
+        raise ServiceError(f"service: the world sent no final report (last step {last_t}); "
+                           f"see {launch.run_dir}/world.log")
     summary = finals["world"]["summary"]
     summary = _merge(summary, finals, cfg, launch)
     summary["wall_s"] = round(time.perf_counter() - t_start, 3)
@@ -230,7 +233,10 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
 
 
 def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
+    """Handle queued metrics. Per-step callbacks get the world's step message with the channel's
+    packet counts of that step merged in (``packets``), when the channel reported them."""
     last = None
+    link = finals.setdefault("_link", {})
     item = launch.node.get(timeout)
     while item is not None:
         kind, msg, recv_ns, key = item
@@ -238,7 +244,10 @@ def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
             src = msg.get("source")
             if msg.get("final"):
                 finals[src] = msg
+            elif src == "channel":
+                link[int(msg["t"])] = msg.get("counts", {})
             elif src == "world":
+                msg["packets"] = link.pop(int(msg["t"]), None)
                 last = int(msg["t"])
                 if bar:
                     bar.update(1)

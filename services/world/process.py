@@ -71,13 +71,15 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
         if not timing.lockstep:
             sleep_until(t0)
         obs = env.observe()
-        node.publish(keys.state, "state", t=t, t0=t0, pos=env.pos, goals=env.goals,
-                     completed=env.episode.completed, done=False)
         for k, r in enumerate(parts):
             sub = obs.subset(np.arange(r.start, r.stop))
             node.publish(keys.obs(k), "obs", t=t, t0=t0, ids=sub.agent_ids, pos=sub.positions, goals=sub.goals,
                          fov=sub.fov, goal_vec=sub.goal_vec, coords=sub.coords, mask=sub.mask,
                          peer_ptr=sub.peer_ptr, peers=sub.peers, peer_pos=sub.peer_pos)
+        # After the observations (the edges' critical path): positions for the radio, goals for
+        # the task manager.
+        node.publish(keys.state, "state", t=t, t0=t0, pos=env.pos, goals=env.goals,
+                     completed=env.episode.completed, done=False)
         actions = np.zeros(cfg.agents, np.int64)
         connected = np.zeros(cfg.agents, bool)
         got: set[int] = set()
