@@ -46,6 +46,7 @@ def run_channel(node: Node, cfg, grid: Grid, timing: StepTiming, has_cloud: bool
     node.subscribe(keys.dltx)
     node.subscribe(keys.control)
     node.watch_alive()
+    node.declare(keys.grants, keys.ulrx, keys.metrics, *(keys.dl(k) for k in range(len(parts))))
     node.announce("channel")
     buffered: dict[tuple[str, int], list] = {}
     stats = {"steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0, "cloud_late_steps": 0,

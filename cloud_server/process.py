@@ -26,6 +26,7 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
     node.subscribe(keys.state)
     node.subscribe(keys.ulrx)
     node.subscribe(keys.control)
+    node.declare(keys.dltx)
     node.announce("cloud")
     goals: dict[int, np.ndarray] = {}
     pending: dict[int, dict] = {}

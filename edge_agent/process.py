@@ -38,6 +38,7 @@ def run_edge(node: Node, edge_index: int, agent_ids: range, controller, grid: Gr
     if has_cloud:
         node.subscribe(keys.grants)
         node.subscribe(keys.dl(edge_index))
+    node.declare(keys.intent(edge_index), *((keys.ulb(edge_index),) if has_cloud else ()))
     node.announce(f"edge/{edge_index}")
     buffered: dict[tuple[str, int], dict] = {}
     stats = {"steps": 0, "ul_sent": 0, "dl_applied": 0, "dl_late": 0, "dl_missing": 0, "compute_s": [],

@@ -79,6 +79,8 @@ def test_clean_shutdown_and_edge_fault(tmp_path):
     events = [(f["process"], f["event"]) for f in s["faults"]]
     assert ("edge/1", "leave") in events
     assert ("edge/1", "join") in events
+    recorded = [(f["process"], f["event"]) for f in read_json(s["recording"], "/faults")]
+    assert ("edge/1", "leave") in recorded and ("edge/1", "join") in recorded
     # The frozen agents' intents were missing while edge/1 was down, and only then.
     missing = s["deadline_breakdown"]["missing_intents"]
     assert 8 * 5 <= missing < 8 * 40
@@ -138,3 +140,25 @@ def test_cloud_fault_falls_back_to_local_and_resumes(tmp_path):
     moved_while_down = sum(r["moved"] for r in s["series"] if 8 <= r["t"] < 13)
     assert moved_while_down > 0
     assert s["packets"]["lost_deadline"] > 0
+
+
+def test_short_soak_64_edge_processes(tmp_path):
+    """The bounded soak of the suite: 64 edge processes x 100 steps at T_pkt = 100 ms. The long
+    soak (N=256, 1,000 steps) is `cdc bench service`."""
+    pids = {}
+
+    def grab(launch, t):
+        pids.setdefault("all", launch.pids())
+
+    cfg = RunConfig(mode="service", map="gen:random:64x64:0.2:seed=1", agents=128, steps=100, seed=0,
+                    edge_processes=64, tpkt=0.1)
+    t0 = time.monotonic()
+    s = run_service(cfg, run_dir=tmp_path / "soak", faults=grab)
+    assert s["steps"] == 100 and s["tnct"] > 0
+    assert sum(s["bad_messages"].values()) == 0
+    assert s["messages"]["unaccounted"] == 0, s["messages"]  # late, maybe; lost, never
+    # A functional bound for a shared CI box; `cdc bench service` measures the 99.5 % target.
+    assert s["deadline_misses"] <= 40, s["deadline_breakdown"]
+    assert time.monotonic() - t0 < 200
+    time.sleep(0.3)
+    assert len(pids["all"]) == 66 and _gone(pids["all"])

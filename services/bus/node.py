@@ -34,6 +34,13 @@ class Node:
         self._raw_tap = raw_tap
 
     # ------------------------------------------------------------ publishing
+    def declare(self, *keys: str) -> None:
+        """Declare publishers up front (before announcing), so the first step does not pay for
+        the declaration round trips."""
+        for key in keys:
+            if key not in self._pubs:
+                self._pubs[key] = self.session.declare_publisher(key, congestion_control=BLOCK)
+
     def publish(self, key: str, kind: str, **fields) -> int:
         data = schemas.encode(kind, **fields)
         pub = self._pubs.get(key)

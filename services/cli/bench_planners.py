@@ -220,7 +220,7 @@ def bench_pibt(map_spec: str = "random-64-64-20", agents: int = 256, seeds: int 
 
     _warm_numba("pibt")
     have_ref = False
-    ref_reason = ""
+    ref_reason = "reference not run (--no-reference)"
     if reference:
         try:
             import pymapf.algorithms.pibt  # noqa: F401
@@ -251,6 +251,9 @@ def bench_pibt(map_spec: str = "random-64-64-20", agents: int = 256, seeds: int 
                "plan_ms_p99": float(np.percentile(ps, 99)), "run_plan_s": float(whole.sum() / 1e3),
                "tables_s": float(cloud.core.tables_s),
                "conflicts": int(ours["events"]["vertex"] + ours["events"]["edge"])}
+        plain = PibtController(priority="elapsed", samples=1)  # the paper's lifelong PIBT, for comparison
+        pe = ideal_episode(map_spec, agents, s, "pibt", 1.0, (0.0, 0.0, 0.0), steps, tau_ms, maps_dir, cloud=plain)
+        row["plain_tnct"] = pe["tnct"]
         if have_ref:
             rps, rtab = [], []
             for _ in range(repeats):
@@ -271,7 +274,8 @@ def bench_pibt(map_spec: str = "random-64-64-20", agents: int = 256, seeds: int 
            "tnct": float(np.mean([r["tnct"] for r in rows])),
            "plan_ms_mean": float(np.mean([r["plan_ms_mean"] for r in rows])),
            "plan_ms_p99": float(np.max([r["plan_ms_p99"] for r in rows])),
-           "run_plan_s": float(np.max([r["run_plan_s"] for r in rows]))}
+           "run_plan_s": float(np.max([r["run_plan_s"] for r in rows])),
+           "plain_tnct": float(np.mean([r["plain_tnct"] for r in rows]))}
     checks = {"plan_ms_mean<=1.0": agg["plan_ms_mean"] <= 1.0, "plan_ms_p99<=2.5": agg["plan_ms_p99"] <= 2.5,
               "run<=0.5s": agg["run_plan_s"] <= 0.5}
     if have_ref:
@@ -294,7 +298,9 @@ def _print_pibt(res: dict) -> None:
           f"(all connected, ideal channel, deterministic moves; per-step minimum over {a['repeats']} repeats)")
     hdr = f"  {'':10s} {'TNCT':>8s} {'plan ms mean':>13s} {'plan ms p99':>12s} {'run s (tables incl.)':>21s}"
     print(hdr)
-    print(f"  {'ours':10s} {a['tnct']:8.1f} {a['plan_ms_mean']:13.3f} {a['plan_ms_p99']:12.3f} {a['run_plan_s']:21.3f}")
+    print(f"  {'ours':10s} {a['tnct']:8.1f} {a['plan_ms_mean']:13.3f} {a['plan_ms_p99']:12.3f} {a['run_plan_s']:21.3f}"
+          f"   (aging-distance priority, best of 4 samples)")
+    print(f"  {'ours plain':10s} {a['plain_tnct']:8.1f}   (elapsed priority, 1 sample: the paper's lifelong PIBT)")
     if "ref_tnct" in a:
         print(f"  {'pymapf':10s} {a['ref_tnct']:8.1f} {a['ref_plan_ms_mean']:13.3f} {a['ref_plan_ms_p99']:12.3f} "
               f"{a['ref_run_s']:21.3f}   (tables {a['ref_tables_s']:.3f} s)")
@@ -319,7 +325,7 @@ def cmd_bench_pibt(args: argparse.Namespace) -> int:
 def bench_odrm(maps=BENCH_MAPS, agents=(64, 128), seeds: int = 10, steps: int = 128, tau_ms: float = 20.0,
                rchs=(0.25, 0.5, 0.75, 1.0), scaling_agents: int = 128, scaling_seeds: int = 2,
                maps_dir: str | None = None, plot: str | None = "odrm_scaling.png", progress: bool = False,
-               tnct: bool = True, scaling: bool = True) -> dict:
+               tnct: bool = True, scaling: bool = True, scaling_taus: tuple = ()) -> dict:
     out = {"tnct": [], "scaling": [], "tau_ms": tau_ms, "steps": steps,
            "link": "services.runner.link (ideal channel)" if _link_available() else "emulated ideal channel"}
     if tnct:
@@ -345,48 +351,54 @@ def bench_odrm(maps=BENCH_MAPS, agents=(64, 128), seeds: int = 10, steps: int = 
     if scaling:
         from services.mapf.maps import resolve_map
 
-        for mp in maps:
-            g = resolve_map(mp, _maps_dir(maps_dir))
-            for rch in rchs:
-                ms = []
-                planned = []
-                for s in range(scaling_seeds):
-                    r = episode(mp, scaling_agents, s, "odrm-astar", rch, steps=steps, tau_ms=tau_ms,
-                                maps_dir=maps_dir)
-                    ms.extend(np.asarray(r["plan_s"]) * 1e3)
-                    planned.append(r.get("cloud", {}).get("odrm", {}).get("planned_mean", float("nan")))
-                ms = np.asarray(ms) if ms else np.zeros(1)
-                row = {"map": mp, "cells": int(g.num_free), "size": f"{g.height}x{g.width}", "rch": rch,
-                       "agents": scaling_agents, "step_ms_mean": float(ms.mean()),
-                       "step_ms_p50": float(np.percentile(ms, 50)), "step_ms_p90": float(np.percentile(ms, 90)),
-                       "step_ms_p99": float(np.percentile(ms, 99)), "planned_mean": float(np.nanmean(planned))}
-                out["scaling"].append(row)
-                if progress:
-                    print(json.dumps(row), file=sys.stderr)
+        for tau in scaling_taus or (tau_ms,):
+            for mp in maps:
+                g = resolve_map(mp, _maps_dir(maps_dir))
+                for rch in rchs:
+                    ms = []
+                    planned = []
+                    for s in range(scaling_seeds):
+                        r = episode(mp, scaling_agents, s, "odrm-astar", rch, steps=steps, tau_ms=tau,
+                                    maps_dir=maps_dir)
+                        ms.extend(np.asarray(r["plan_s"]) * 1e3)
+                        planned.append(r.get("cloud", {}).get("odrm", {}).get("planned_mean", float("nan")))
+                    ms = np.asarray(ms) if ms else np.zeros(1)
+                    row = {"map": mp, "cells": int(g.num_free), "size": f"{g.height}x{g.width}", "rch": rch,
+                           "agents": scaling_agents, "tau_ms": tau, "step_ms_mean": float(ms.mean()),
+                           "step_ms_p10": float(np.percentile(ms, 10)), "step_ms_p50": float(np.percentile(ms, 50)),
+                           "step_ms_p90": float(np.percentile(ms, 90)), "step_ms_p99": float(np.percentile(ms, 99)),
+                           "planned_mean": float(np.nanmean(planned))}
+                    out["scaling"].append(row)
+                    if progress:
+                        print(json.dumps(row), file=sys.stderr)
         if plot:
-            out["plot"] = _plot_scaling(out["scaling"], plot, tau_ms)
+            out["plot"] = _plot_scaling(out["scaling"], plot)
     return out
 
 
-def _plot_scaling(rows: list[dict], path: str, tau_ms: float) -> str:
+def _plot_scaling(rows: list[dict], path: str) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=130)
-    for mp in dict.fromkeys(r["map"] for r in rows):
-        rr = [r for r in rows if r["map"] == mp]
-        x = [r["rch"] for r in rr]
-        ax.plot(x, [r["step_ms_mean"] for r in rr], marker="o", label=f"{mp} ({rr[0]['size']}, {rr[0]['cells']} free)")
-        ax.fill_between(x, [r["step_ms_p50"] for r in rr], [r["step_ms_p90"] for r in rr], alpha=0.15)
-    ax.axhline(tau_ms, color="k", ls="--", lw=0.8, label=f"budget tau = {tau_ms:g} ms")
-    ax.set_xlabel("channel ratio r_ch")
-    ax.set_ylabel("odrm-astar cloud time per step (ms)")
-    n = rows[0]["agents"] if rows else 0
-    ax.set_title(f"ODrM*+A* per-step time, N = {n} (line: mean, band: p50-p90)", fontsize=9)
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
+    taus = list(dict.fromkeys(r["tau_ms"] for r in rows))
+    fig, axes = plt.subplots(1, len(taus), figsize=(5.5 * len(taus), 3.9), dpi=130, squeeze=False)
+    for ax, tau in zip(axes[0], taus):
+        sub = [r for r in rows if r["tau_ms"] == tau]
+        for mp in dict.fromkeys(r["map"] for r in sub):
+            rr = [r for r in sub if r["map"] == mp]
+            x = [r["rch"] for r in rr]
+            ax.plot(x, [r["step_ms_p50"] for r in rr], marker="o",
+                    label=f"{mp} ({rr[0]['size']}, {rr[0]['cells']} free)")
+            ax.fill_between(x, [r["step_ms_p10"] for r in rr], [r["step_ms_p90"] for r in rr], alpha=0.15)
+        ax.axhline(tau, color="k", ls="--", lw=0.8, label=f"budget tau = {tau:g} ms")
+        ax.set_xlabel("channel ratio r_ch")
+        ax.set_ylabel("odrm-astar cloud time per step (ms)")
+        n = sub[0]["agents"] if sub else 0
+        ax.set_title(f"ODrM*+A* per-step time, N = {n}, tau = {tau:g} ms (median, p10-p90)", fontsize=9)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -405,11 +417,12 @@ def _print_odrm(res: dict) -> None:
         print("  (mean ± half-width of the 95 % t-interval over seeds; ran / t/o: fraction of steps ODrM* ran /"
               " hit the budget)")
     if res["scaling"]:
-        print(f"  per-step time of odrm-astar, N = {res['scaling'][0]['agents']}:")
-        print(f"  {'map':18s} {'free':>6s} {'r_ch':>5s} {'mean ms':>8s} {'p50':>7s} {'p90':>7s} {'p99':>7s} {'|V|':>6s}")
+        print(f"  per-step time of odrm-astar, N = {res['scaling'][0]['agents']} (|V|: agents ODrM* planned, mean):")
+        print(f"  {'map':18s} {'free':>6s} {'tau':>5s} {'r_ch':>5s} {'mean ms':>8s} {'p50':>7s} {'p90':>7s} {'p99':>7s} "
+              f"{'|V|':>6s}")
         for r in res["scaling"]:
-            print(f"  {r['map']:18s} {r['cells']:6d} {r['rch']:5.2f} {r['step_ms_mean']:8.2f} {r['step_ms_p50']:7.2f} "
-                  f"{r['step_ms_p90']:7.2f} {r['step_ms_p99']:7.2f} {r['planned_mean']:6.1f}")
+            print(f"  {r['map']:18s} {r['cells']:6d} {r['tau_ms']:5g} {r['rch']:5.2f} {r['step_ms_mean']:8.2f} "
+                  f"{r['step_ms_p50']:7.2f} {r['step_ms_p90']:7.2f} {r['step_ms_p99']:7.2f} {r['planned_mean']:6.1f}")
     if res.get("plot"):
         print(f"  plot {res['plot']}")
 
@@ -420,9 +433,12 @@ def cmd_bench_odrm(args: argparse.Namespace) -> int:
     rchs = tuple(float(x) for x in args.rch.split(","))
     if any(not 0.0 <= r <= 1.0 for r in rchs):
         raise ValueError("--rch: every value must be in [0, 1]")
+    taus = tuple(float(x) for x in args.scaling_tau_ms.split(",")) if args.scaling_tau_ms else (args.tau_ms,)
+    if any(t <= 0 for t in taus):
+        raise ValueError("--scaling-tau-ms: every budget must be positive")
     res = bench_odrm(maps, agents, args.seeds, args.steps, args.tau_ms, rchs, args.scaling_agents,
                      args.scaling_seeds, args.maps_dir, None if args.no_plot else args.plot, args.verbose,
-                     tnct=not args.no_tnct, scaling=not args.no_scaling)
+                     tnct=not args.no_tnct, scaling=not args.no_scaling, scaling_taus=taus)
     if args.json:
         print(json.dumps(res))
     else:
@@ -456,6 +472,8 @@ def add_bench_planners(bsub) -> None:
     q.add_argument("--rch", default="0.25,0.5,0.75,1.0", help="comma-separated r_ch for the scaling figure")
     q.add_argument("--scaling-agents", type=int, default=128)
     q.add_argument("--scaling-seeds", type=int, default=2)
+    q.add_argument("--scaling-tau-ms", default=None,
+                   help="comma-separated budgets for the scaling figure, one panel each (default: --tau-ms)")
     q.add_argument("--plot", default="runs/bench/odrm_scaling.png", help="PNG of the runtime-scaling figure")
     q.add_argument("--no-plot", action="store_true")
     q.add_argument("--no-tnct", action="store_true", help="only the scaling figure")

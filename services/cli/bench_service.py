@@ -26,13 +26,15 @@ def bench_service(args) -> int:
 
     s = run_service(cfg, faults=sample)
     edge_rss = [v for k, v in rss.items() if k.startswith("edge/")]
-    growth = max(((v[-1] - v[0]) / v[0] for v in rss.values() if len(v) >= 2), default=0.0)
-    lost_other = s["bad_messages"]["world"] + s["deadline_breakdown"]["missing_intents"]
+    # Growth over the run, from the first sample after start-up (10 % into the run).
+    growth = max(((v[-1] - v[1]) / v[1] for v in rss.values() if len(v) >= 3), default=0.0)
+    lost_other = sum(s["bad_messages"].values()) + int(s["messages"]["unaccounted"] or 0)
     row = {
         "map": s["map"], "agents": s["agents"], "edge_processes": cfg.edge_processes, "steps": s["steps"],
         "tpkt_s": cfg.tpkt, "controller": cfg.controller,
         "steps_meeting_deadlines": round(1 - s["deadline_misses"] / max(s["steps"], 1), 5),
         "deadline_misses": s["deadline_misses"], "missing_intents": s["deadline_breakdown"]["missing_intents"],
+        "clock_slips": s["deadline_breakdown"].get("clock_slips", 0), "messages": s["messages"],
         "messages_lost_unmodelled": int(lost_other),
         "overhead_ms": s["latency"]["overhead"], "step_ms": s["latency"]["step"],
         "edge_rss_mb_max": round(max((max(v) for v in edge_rss), default=0.0), 1),

@@ -49,6 +49,14 @@ class Observation:
     def n(self) -> int:
         return int(self.agent_ids.shape[0])
 
+    def slice(self, start: int, stop: int) -> "Observation":
+        """Rows ``start:stop`` (a contiguous block, as edge processes host): views, no gathers."""
+        a, b = int(self.peer_ptr[start]), int(self.peer_ptr[stop])
+        return Observation(self.t, self.agent_ids[start:stop], self.positions[start:stop], self.goals[start:stop],
+                           self.fov[start:stop], self.goal_vec[start:stop], self.coords[start:stop],
+                           self.mask[start:stop], self.peer_ptr[start:stop + 1] - a, self.peers[a:b],
+                           None if self.peer_pos is None else self.peer_pos[a:b])
+
     def subset(self, rows: np.ndarray) -> "Observation":
         rows = np.asarray(rows, dtype=np.int64)
         starts, ends = self.peer_ptr[rows], self.peer_ptr[rows + 1]

@@ -32,6 +32,8 @@ from services.runner.controllers import CONTROLLERS
 from services.runner.summary import percentiles_ms
 
 READY_TIMEOUT_S = 60.0
+EDGE_ZENOH_RUNTIME = ("(rx: (handover: app), net: (handover: app), acc: (handover: app), "
+                      "tx: (handover: app), app: (worker_threads: 1))")
 
 
 class ServiceError(RuntimeError):
@@ -73,7 +75,8 @@ class Launch:
         (self.run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
 
     # ------------------------------------------------------------------ processes
-    def _spawn(self, role: str, name: str, extra: list[str], cmd: list[str] | None = None) -> None:
+    def _spawn(self, role: str, name: str, extra: list[str], cmd: list[str] | None = None,
+               env: dict | None = None) -> None:
         if cmd is None:
             cmd = [sys.executable, "-m", "services.cli", role, "--endpoint", self.child_endpoint or self.endpoint,
                    "--run-id", self.run_id, "--config", str(self.run_dir / "config.json"), *extra]
@@ -82,7 +85,7 @@ class Launch:
         if self._wrap is not None:
             cmd = [*self._wrap(name), *cmd]
         log = open(self.run_dir / f"{name.replace('/', '-')}.log", "ab")
-        env = dict(os.environ if self._env is None else self._env)
+        env = dict(env if env is not None else os.environ if self._env is None else self._env)
         env.setdefault("PYTHONUNBUFFERED", "1")
         if not env.get("ZENOH_RUNTIME", "x").strip():
             env.pop("ZENOH_RUNTIME")
@@ -96,7 +99,12 @@ class Launch:
         r = edge_partition(self.cfg.agents, self.cfg.edge_processes)[k]
         argv = edge_argv(self.cfg, str(self.run_dir / "config.json"), self.child_endpoint or self.endpoint,
                          self.run_id, k, f"{r.start}-{r.stop - 1}", self.bus_config)
-        self._spawn("edge", f"edge/{k}", [], [sys.executable, "-m", "edge_agent", *argv])
+        env = None
+        if "ZENOH_RUNTIME" not in os.environ:
+            # Fewer zenoh threads per edge process (9 -> 5): with dozens of edges on a few
+            # cores the context switches, not the bytes, are what costs (notes/zenoh.md).
+            env = {**os.environ, "ZENOH_RUNTIME": EDGE_ZENOH_RUNTIME}
+        self._spawn("edge", f"edge/{k}", [], [sys.executable, "-m", "edge_agent", *argv], env=env)
 
     def start_cloud(self) -> None:
         self._spawn("cloud", "cloud", [])
@@ -277,10 +285,18 @@ def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: Launch) -> dict:
     }
     summary["deadline_misses"] = int(world["miss_steps"] + 0)
     summary["deadline_breakdown"] = {"missing_intents": world["missing_intents"],
+                                     "clock_slips": len(world.get("clock_slips", [])),
                                      "ul_late": int(ch.get("ul_late_steps", 0)),
                                      "cloud_late": int(ch.get("cloud_late_steps", 0))}
     miss_steps = set(ch.get("late_steps", [])) | set(world.get("late_steps", []))
     summary["deadline_misses"] = max(summary["deadline_misses"], len(miss_steps))
+    # Every intent an edge sent either arrived in time, arrived late, or is unaccounted for (a
+    # message the bus lost: must be zero; the channel's drops are counted in `packets`).
+    sent = sum(int(f.get("stats", {}).get("steps", 0)) for k, f in finals.items() if k.startswith("edge/"))
+    got = int(world.get("intents_on_time", 0)) + int(world.get("late_intents", 0))
+    summary["messages"] = {"intents_sent": sent, "intents_on_time": int(world.get("intents_on_time", 0)),
+                           "intents_late": int(world.get("late_intents", 0)),
+                           "unaccounted": max(0, sent - got) if sent else None}
     summary["faults"] = world["faults"]
     summary["bad_messages"] = {"world": world["bad_messages"], "channel": ch.get("bad_messages", 0),
                                "cloud": cl.get("bad_messages", 0)}

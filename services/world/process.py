@@ -40,6 +40,7 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
     node.subscribe(keys.control)
     node.watch_alive()
     warmup()
+    node.declare(keys.state, keys.metrics, *(keys.obs(k) for k in range(len(parts))))
     node.announce("world")
     metrics = Metrics(cfg, grid)
 
@@ -56,6 +57,8 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
             raise TimeoutError("world: no start message")
 
     missing_intents = 0
+    clock_slips: list[dict] = []
+    on_time_total = late_total = 0
     step_s: list[float] = []
     overhead_s: list[float] = []
     miss_steps = 0
@@ -66,13 +69,24 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
     for t in range(cfg.steps):
         for name, up in node.alive_events():
             if (name.startswith("edge/") or name in ("cloud", "channel")) and not (t == 0 and up):
-                faults.append({"t": t, "process": name, "event": "join" if up else "leave"})
-        t0 = start_ns + int(t * timing.tpkt * 1e9) if not timing.lockstep else time.time_ns()
-        if not timing.lockstep:
+                fault = {"t": t, "process": name, "event": "join" if up else "leave"}
+                faults.append(fault)
+                node.publish(keys.metrics, "metrics", source="fault", **fault)  # -> /faults in the recording
+        if timing.lockstep:
+            t0 = time.time_ns()
+        else:
+            t0 = start_ns + int(t * timing.tpkt * 1e9)
+            lag = time.time_ns() - t0
+            if lag > 0.25 * timing.tpkt * 1e9:
+                # The previous step overran (or the start came late): run this step on a fresh
+                # clock rather than with deadlines already in the past. Counted, never hidden.
+                clock_slips.append({"t": t, "lag_ms": round(lag / 1e6, 2)})
+                start_ns += lag
+                t0 += lag
             sleep_until(t0)
         obs = env.observe()
         for k, r in enumerate(parts):
-            sub = obs.subset(np.arange(r.start, r.stop))
+            sub = obs.slice(r.start, r.stop)
             node.publish(keys.obs(k), "obs", t=t, t0=t0, ids=sub.agent_ids, pos=sub.positions, goals=sub.goals,
                          fov=sub.fov, goal_vec=sub.goal_vec, coords=sub.coords, mask=sub.mask,
                          peer_ptr=sub.peer_ptr, peers=sub.peers, peer_pos=sub.peer_pos)
@@ -80,6 +94,8 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
         # the task manager.
         node.publish(keys.state, "state", t=t, t0=t0, pos=env.pos, goals=env.goals,
                      completed=env.episode.completed, done=False)
+        published_ns = time.time_ns()
+        intent_ns: list[int] = []
         actions = np.zeros(cfg.agents, np.int64)
         connected = np.zeros(cfg.agents, bool)
         got: set[int] = set()
@@ -89,6 +105,7 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
         intent_deadline = timing.deadline_ns(t0, "intent")
         late = 0
         for msg in pending.pop(t, []):
+            on_time_total += 1
             got.add(int(msg["edge"]))
             _apply_intent(msg, actions, connected)
         while True:
@@ -113,8 +130,11 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
                 continue
             if mt < t:
                 late += 1
+                late_total += 1
                 continue
             got.add(int(msg["edge"]))
+            on_time_total += 1
+            intent_ns.append(recv_ns)
             compute = max(compute, float(msg.get("compute_s", 0.0)))
             dl_missed += int(msg.get("dl_late", 0))
             ul_missed += int(msg.get("ul_late", 0))
@@ -129,7 +149,7 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
         busy = (done_ns - t0) / 1e9
         step_s.append(busy)
         overhead_s.append(max(0.0, busy - compute - (2 * timing.air_s if connected.any() else 0.0)))
-        if missing or dl_missed or ul_missed or late:
+        if missing or dl_missed or ul_missed or late or (clock_slips and clock_slips[-1]["t"] == t):
             miss_steps += 1
         rec = StepRecord(info.t, info, env.pos.copy(), env.goals.copy(), env.episode.completed,
                          _LinkView(connected, {"connected": int(connected.sum())}), {"step": busy})
@@ -138,11 +158,16 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
                      completed=int(info.completed.sum()), connected=np.flatnonzero(connected).astype(np.int64),
                      pos=env.pos, goals=env.goals, missing_intents=missing, step_s=busy,
                      events=info.events, wait=info.wait, actions=info.actions,
-                     completed_ids=np.flatnonzero(info.completed).astype(np.int64))
+                     completed_ids=np.flatnonzero(info.completed).astype(np.int64),
+                     publish_ms=(published_ns - t0) / 1e6,
+                     first_intent_ms=(min(intent_ns) - t0) / 1e6 if intent_ns else -1.0,
+                     last_intent_ms=(max(intent_ns) - t0) / 1e6 if intent_ns else -1.0)
     summary = metrics.summary(env, wall_s=(time.time_ns() - start_ns) / 1e9)
-    summary["world"] = {"missing_intents": missing_intents, "late_intents": 0, "step_s": step_s,
+    summary["world"] = {"missing_intents": missing_intents, "late_intents": late_total,
+                        "intents_on_time": on_time_total, "step_s": step_s,
                         "overhead_s": overhead_s, "miss_steps": miss_steps, "faults": faults,
-                        "bad_messages": node.bad_messages, "stopped": quit_requested}
+                        "bad_messages": node.bad_messages, "stopped": quit_requested,
+                        "clock_slips": clock_slips}
     summary["series"] = metrics.series
     node.publish(keys.metrics, "metrics", t=env.t, source="world", final=True, summary=summary)
     return summary
