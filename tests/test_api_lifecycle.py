@@ -315,7 +315,7 @@ def test_service_mode_experiment(server, client):
 
     if not service_mode_available():
         pytest.skip("service mode (services/runner/service.py) is not installed")
-    cfg = dict(SMALL, mode="service", steps=15, tpkt=0.1)
+    cfg = dict(SMALL, mode="service", steps=15, tpkt=0.1, controller="reserve-astar")
     r = client.post("/experiments", json=cfg)
     assert r.status_code == 201, r.text
     eid = r.json()["id"]
@@ -325,6 +325,19 @@ def test_service_mode_experiment(server, client):
     m = client.get(f"/experiments/{eid}/metrics").json()
     assert m["mode"] == "service" and m["steps"] == 15 and len(m["series"]) == 15
     assert "deadline_misses" in m and "latency" in m
+    # the channel's per-step UL-DL exchange counts reach the series rows (as batch rows carry link
+    # counts) and, summed, the live frame's packet counters
+    keys = ("attempted", "delivered", "lost_fbl", "lost_deadline")
+    with_counts = [r for r in m["series"] if "attempted" in r]
+    assert len(with_counts) >= len(m["series"]) - 3, m["series"]  # a step may miss them (> 0.5 s late)
+    assert sum(r["attempted"] for r in with_counts) > 0, m["series"]
+    assert all(r["attempted"] >= r["delivered"] + r["lost_fbl"] + r["lost_deadline"] for r in with_counts)
+    assert sum(r["delivered"] for r in with_counts) > 0
+    sums = {k: sum(r.get(k, 0) for r in m["series"]) for k in keys}
+    assert all(sums[k] <= m["packets"][k] for k in keys), (sums, m["packets"])  # steps without a report add 0
+    frame = client.get(f"/experiments/{eid}/state").json()["frame"]
+    assert {k: frame["packets"][k] for k in keys} == sums
+    assert frame["connected"] is not None and len(frame["positions"]) == cfg["agents"]
     assert client.get(f"/experiments/{eid}/recording").status_code == 200
     # nothing of the run is left behind
     import psutil

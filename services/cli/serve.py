@@ -20,8 +20,8 @@ def add_serve_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", default="runs", help="where runs and the SQLite store live (default ./runs/)")
     p.add_argument("--maps-dir", default=None, help="directory searched for MovingAI map names")
     p.add_argument("--db-url", default=None, metavar="URL",
-                   help="SQLAlchemy database URL, e.g. postgresql+psycopg://user@host/cdc "
-                        "(default: SQLite file in the data dir)")
+                   help="SQLAlchemy database URL, e.g. postgresql+psycopg://user@host/cdc (default $CDC_DB_URL, "
+                        "else a SQLite file in the data dir; prefer the variable for a URL with a password)")
     p.add_argument("--token", default=None,
                    help="API token for mutating endpoints (prefer $CDC_API_TOKEN: argv is visible to others)")
     p.add_argument("--max-parallel", type=int, default=1, metavar="K",
@@ -31,6 +31,7 @@ def add_serve_args(p: argparse.ArgumentParser) -> None:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     import logging
+    import os
 
     import uvicorn
 
@@ -38,7 +39,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from services.control_plane.settings import Settings
 
     settings = Settings(host=args.host, port=args.port, data_dir=args.data_dir, maps_dir=args.maps_dir,
-                        database_url=args.db_url, token=args.token, max_parallel=args.max_parallel).check()
+                        database_url=args.db_url or os.environ.get("CDC_DB_URL") or None, token=args.token,
+                        max_parallel=args.max_parallel).check()
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), format="%(asctime)s %(name)s %(message)s")
     try:
         app = create_app(settings)

@@ -43,13 +43,18 @@ class State:
         self.start_runner = start_runner
 
     def acquire_data_dir(self) -> None:
-        """One control plane per data directory (a second would reap the first one's runs)."""
+        """One control plane per data directory and per store (a second would reap the first one's runs)."""
         f = open(self.settings.data_dir / "control_plane.lock", "a+")
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             f.close()
             raise RuntimeError(f"another control plane is using {self.settings.data_dir}") from None
+        try:
+            self.store.acquire_exclusive()  # PostgreSQL: one control plane per database, too
+        except BaseException:
+            f.close()
+            raise
         f.seek(0)
         f.truncate()
         f.write(str(os.getpid()))

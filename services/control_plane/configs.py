@@ -125,11 +125,16 @@ class ConfigValidator:
     def semantic(self, d: dict) -> dict:
         """Checks that need the code base or the map; returns the config to store."""
         d = {k: v for k, v in d.items() if k not in SERVER_ONLY}
+        from services.radio.config import RadioConfigError
+
         try:
             cfg = RunConfig.from_dict(d)
             cfg.validate()
         except (ConfigError, TypeError) as e:
             raise FieldError(field_of(str(e)), str(e)) from None
+        except RadioConfigError as e:  # RunConfig.validate builds the RadioConfig: "f0_ghz: ..." -> radio.f0_ghz
+            msg = f"radio.{e}"
+            raise FieldError(field_of(msg, "radio"), msg) from None
         if cfg.steps > self.settings.max_steps:
             raise FieldError("steps", f"steps: at most {self.settings.max_steps}, got {cfg.steps}")
         if cfg.mode == "service" and not service_mode_available():

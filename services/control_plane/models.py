@@ -12,7 +12,7 @@ import dataclasses
 import typing
 from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
 
 from services.runner.config import RunConfig
 
@@ -122,6 +122,13 @@ class SweepIn(_Strict):
                                                    "product, e.g. {\"map\": [...], \"agents\": [16, 32], "
                                                    "\"rch\": [0, 0.5, 1], \"controller\": [...], \"seed\": [0, 1]}")
     base: dict[str, Any] = Field(default_factory=dict, description="config fields shared by every cell")
+
+    @field_validator("name")
+    @classmethod
+    def _no_nul(cls, v: Optional[str]) -> Optional[str]:
+        if v is not None and "\x00" in v:  # the store keeps it as text, and PostgreSQL text cannot hold NUL
+            raise ValueError("must not contain NUL characters")
+        return v
 
 
 class SweepCellOut(BaseModel):

@@ -9,7 +9,7 @@ _lock = threading.Lock()
 # Per-step link counters a series row may carry (batch: services.runner.link; service: the world), and colours.
 LINK_KEYS = {"connected": "tab:blue", "ul_granted": "tab:gray", "ul_ok": "tab:green", "dl_granted": "tab:olive",
              "dl_ok": "tab:cyan", "attempted": "tab:gray", "delivered": "tab:green", "lost_fbl": "tab:red",
-             "lost_deadline": "tab:orange", "missing_intents": "tab:purple"}
+             "lost_deadline": "tab:orange", "not_answered": "tab:brown", "missing_intents": "tab:purple"}
 
 CONTROLLER_STYLE = {"local-astar": ("tab:gray", "o"), "odrm-astar": ("tab:blue", "s"), "pibt": ("tab:green", "^"),
                     "reserve-astar": ("tab:orange", "D"), "hybrid": ("tab:red", "*"), "local-gru": ("tab:purple", "v")}

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 from .settings import Settings
 from .store import Store
-from .worker import ENV_MARKER
+from .worker import ENV_DB_URL, ENV_MARKER
 
 log = logging.getLogger("cdc.control_plane")
 WORKER_MODULE = "services.control_plane.worker"
@@ -205,11 +205,13 @@ class Launcher:
         # Batch runs are logical-time (their results do not depend on timing): they yield the CPU to
         # the API and to service-mode runs, whose deadlines are real.
         nice = 10 if cfg.get("mode", "batch") == "batch" else 0
-        cmd = [sys.executable, "-m", WORKER_MODULE, "--db", s.db_url, "--id", eid, "--data-dir", str(s.data_dir),
-               "--nice", str(nice)]
+        # The store URL goes through the environment, not argv: a database URL may carry a password,
+        # and every user can read a process's command line.
+        cmd = [sys.executable, "-m", WORKER_MODULE, "--id", eid, "--data-dir", str(s.data_dir), "--nice", str(nice)]
         if s.maps_dir:
             cmd += ["--maps-dir", s.maps_dir]
         env = dict(os.environ)
+        env[ENV_DB_URL] = s.db_url
         env[ENV_MARKER] = f"{self.key}:{eid}"
         env.setdefault("PYTHONUNBUFFERED", "1")
         with open(log_path, "ab") as logf:

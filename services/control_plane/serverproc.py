@@ -54,6 +54,7 @@ class ServerProcess:
         cmd += self.extra_args
         env = dict(os.environ)
         env.pop("CDC_API_TOKEN", None)
+        env.pop("CDC_DB_URL", None)  # the store is the data dir's SQLite unless extra_args/env say otherwise
         if self.token:
             env["CDC_API_TOKEN"] = self.token
         env.update(self.env)

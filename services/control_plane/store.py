@@ -3,7 +3,13 @@
 SQLite (the default, one file in the data directory) runs in WAL mode with ``synchronous=NORMAL``
 so the server reads while a worker writes; every write is its own short transaction, opened with
 ``BEGIN IMMEDIATE`` so two writers queue on the busy timeout instead of failing. PostgreSQL works
-through the same code (a ``postgresql+psycopg://`` URL; the driver is not a dependency).
+through the same code (a ``postgresql+psycopg://`` URL; the driver is not a dependency). There,
+transactions are READ COMMITTED, so every read-modify-write locks the rows it decides on
+(``SELECT ... FOR UPDATE``; the queue claims with ``SKIP LOCKED`` and re-checks the status in the
+UPDATE), the migration runs under a transaction-scoped advisory lock, and a control plane holds a
+session advisory lock on the store for its lifetime (:meth:`Store.acquire_exclusive`). JSON stays
+in TEXT columns (spliced into responses as is; ``json.dumps`` escapes NUL, which PostgreSQL text
+cannot hold, and a key containing NUL simply matches nothing).
 
 The schema is versioned: ``schema_version`` holds the applied version and :data:`MIGRATIONS` the
 steps to reach the current one; :meth:`Store.migrate` applies what is missing on start.
@@ -89,6 +95,14 @@ sweeps = Table(
 
 
 _FAST_GET = "SELECT * FROM experiments WHERE id = ?"
+# PostgreSQL advisory lock keys (64-bit): the migration, and "a control plane owns this store".
+_PG_LOCK_MIGRATE = 0x43444301
+_PG_LOCK_OWNER = 0x43444302
+
+
+def _bad_key(key) -> bool:
+    """A lookup key no row can have: PostgreSQL rejects NUL in text parameters, so answer 'not found'."""
+    return isinstance(key, str) and "\x00" in key
 
 
 def _v1(conn) -> None:
@@ -126,7 +140,12 @@ def _sqlite_engine(url: str) -> Engine:
 def make_engine(url: str) -> Engine:
     if url.startswith("sqlite"):
         return _sqlite_engine(url)
-    return create_engine(url, pool_pre_ping=True, pool_size=16, max_overflow=32)
+    u = make_url(url)
+    connect_args: dict = {}
+    if u.get_backend_name() == "postgresql" and u.get_driver_name() in ("psycopg", "psycopg2") \
+            and "connect_timeout" not in u.query:
+        connect_args["connect_timeout"] = 10  # libpq waits forever by default
+    return create_engine(url, pool_pre_ping=True, pool_size=16, max_overflow=32, connect_args=connect_args)
 
 
 def _loads(s: str | None) -> Any:
@@ -144,6 +163,8 @@ class Store:
         u = make_url(url)
         self._sqlite_path = u.database if u.get_backend_name() == "sqlite" and u.database not in (None, "", ":memory:") \
             else None
+        self._pg = u.get_backend_name() == "postgresql"
+        self._owner_conn = None
         self._tls = threading.local()
         self._tls_conns: list = []
         if migrate:
@@ -159,6 +180,8 @@ class Store:
 
     def migrate(self) -> int:
         with self._write() as c:
+            if self._pg:  # two control planes starting at once: one migrates, the other then sees it done
+                c.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_LOCK_MIGRATE})
             schema_version.create(c, checkfirst=True)
             have = c.execute(select(func.max(schema_version.c.version))).scalar() or 0
             for version, step in MIGRATIONS:
@@ -174,7 +197,34 @@ class Store:
         with self._read() as c:
             return c.execute(select(func.max(schema_version.c.version))).scalar() or 0
 
+    def acquire_exclusive(self) -> None:
+        """Claim the store for this control plane (recovery marks every ``running`` experiment of
+        the store ``interrupted``, so two control planes on one database would reap each other's
+        runs). SQLite: the data directory's lock file does it (see ``app.State``). PostgreSQL: a
+        session advisory lock on a connection held until :meth:`close`; the server drops it when
+        that session ends, also when the control plane is killed."""
+        if not self._pg or self._owner_conn is not None:
+            return
+        conn = self.engine.connect()
+        try:
+            ok = conn.execute(text("SELECT pg_try_advisory_lock(:k)"), {"k": _PG_LOCK_OWNER}).scalar()
+            conn.commit()
+        except Exception:
+            conn.close()
+            raise
+        if not ok:
+            conn.close()
+            where = make_url(self.url).render_as_string()  # the password masked
+            raise RuntimeError(f"another control plane is using the database {where}")
+        self._owner_conn = conn
+
     def close(self) -> None:
+        if self._owner_conn is not None:
+            try:
+                self._owner_conn.close()
+            except Exception:
+                pass
+            self._owner_conn = None
         for conn in self._tls_conns:
             try:
                 conn.close()
@@ -199,6 +249,8 @@ class Store:
         return v["id"]
 
     def get_experiment(self, eid: str, config: bool = True) -> dict | None:
+        if _bad_key(eid):
+            return None
         with self._read() as c:
             row = c.execute(select(experiments).where(experiments.c.id == eid)).mappings().first()
         return None if row is None else self._exp_out(row, config)
@@ -209,6 +261,8 @@ class Store:
         On SQLite this bypasses SQLAlchemy (about 30x cheaper per read): a per-thread read-only
         DBAPI connection in autocommit mode, so every SELECT sees the latest committed state.
         """
+        if _bad_key(eid):
+            return None
         if self._sqlite_path is not None:
             conn = getattr(self._tls, "conn", None)
             if conn is None:
@@ -232,6 +286,8 @@ class Store:
 
     def list_experiments(self, status: str | None = None, sweep_id: str | None = None, limit: int = 50,
                          offset: int = 0) -> tuple[list[dict], int]:
+        if _bad_key(sweep_id) or _bad_key(status):
+            return [], 0
         cond = []
         if status:
             cond.append(experiments.c.status == status)
@@ -274,13 +330,17 @@ class Store:
                 return None
         now = time.time()
         with self._write() as c:
+            # SQLite: BEGIN IMMEDIATE serialises this. PostgreSQL: lock the row (skipping rows another
+            # transaction holds, e.g. one being stopped or deleted) and re-check the status on update.
             eid = c.execute(select(experiments.c.id).where(experiments.c.status == "queued")
                             .order_by(experiments.c.created_at, experiments.c.cell, experiments.c.id)
-                            .limit(1)).scalar()
+                            .limit(1).with_for_update(skip_locked=True)).scalar()
             if eid is None:
                 return None
-            c.execute(update(experiments).where(experiments.c.id == eid)
-                      .values(status="running", started_at=now, updated_at=now))
+            n = c.execute(update(experiments).where(and_(experiments.c.id == eid, experiments.c.status == "queued"))
+                          .values(status="running", started_at=now, updated_at=now)).rowcount
+            if not n:
+                return None
             c.execute(insert(transitions).values(experiment_id=eid, at=now, status="running", note="claimed"))
         return eid
 
@@ -293,9 +353,11 @@ class Store:
 
         A queued experiment becomes ``stopped`` at once; a running one gets ``stop_requested``.
         """
+        if _bad_key(eid):
+            return None
         now = time.time()
         with self._write() as c:
-            st = c.execute(select(experiments.c.status).where(experiments.c.id == eid)).scalar()
+            st = c.execute(select(experiments.c.status).where(experiments.c.id == eid).with_for_update()).scalar()
             if st == "queued":
                 c.execute(update(experiments).where(experiments.c.id == eid)
                           .values(status="stopped", finished_at=now, updated_at=now, stop_requested=1))
@@ -306,14 +368,18 @@ class Store:
         return st
 
     def stop_requested(self, eid: str) -> bool:
+        if _bad_key(eid):
+            return False
         with self._read() as c:
             return bool(c.execute(select(experiments.c.stop_requested).where(experiments.c.id == eid)).scalar())
 
     def delete_experiment(self, eid: str) -> str | None:
         """Delete an experiment that is not running. Returns its status before (None if unknown);
         a running experiment is left alone (status ``running`` returned)."""
+        if _bad_key(eid):
+            return None
         with self._write() as c:
-            st = c.execute(select(experiments.c.status).where(experiments.c.id == eid)).scalar()
+            st = c.execute(select(experiments.c.status).where(experiments.c.id == eid).with_for_update()).scalar()
             if st is None or st == "running":
                 return st
             self._delete_rows(c, [eid])
@@ -326,6 +392,8 @@ class Store:
             c.execute(delete(tbl).where(col.in_(ids)))
 
     def transitions_of(self, eid: str) -> list[dict]:
+        if _bad_key(eid):
+            return []
         with self._read() as c:
             rows = c.execute(select(transitions).where(transitions.c.experiment_id == eid)
                              .order_by(transitions.c.n)).mappings().all()
@@ -366,6 +434,8 @@ class Store:
         return self.transition(eid, status, from_statuses=("running",), note=note, **fields)
 
     def series(self, eid: str, after_t: int = -1, limit: int | None = None) -> list[dict]:
+        if _bad_key(eid):
+            return []
         q = select(steps.c.row).where(and_(steps.c.experiment_id == eid, steps.c.t > after_t)).order_by(steps.c.t)
         if limit:
             q = q.limit(limit)
@@ -373,10 +443,14 @@ class Store:
             return [json.loads(r) for (r,) in c.execute(q)]
 
     def summary(self, eid: str) -> dict | None:
+        if _bad_key(eid):
+            return None
         with self._read() as c:
             return _loads(c.execute(select(experiments.c.summary).where(experiments.c.id == eid)).scalar())
 
     def live_frame(self, eid: str) -> tuple[int, str] | None:
+        if _bad_key(eid):
+            return None
         with self._read() as c:
             r = c.execute(select(live.c.t, live.c.frame).where(live.c.experiment_id == eid)).first()
         return None if r is None else (int(r[0]), r[1])
@@ -402,6 +476,8 @@ class Store:
         return sid, ids
 
     def get_sweep(self, sid: str) -> dict | None:
+        if _bad_key(sid):
+            return None
         with self._read() as c:
             row = c.execute(select(sweeps).where(sweeps.c.id == sid)).mappings().first()
         if row is None:
@@ -426,6 +502,8 @@ class Store:
 
     def sweep_cells(self, sid: str) -> list[dict]:
         """The sweep's experiments with their status, config and TNCT, in cell order."""
+        if _bad_key(sid):
+            return []
         cols = [experiments.c.id, experiments.c.cell, experiments.c.status, experiments.c.config,
                 experiments.c.tnct, experiments.c.progress_t, experiments.c.steps]
         with self._read() as c:
@@ -440,13 +518,16 @@ class Store:
 
     def delete_sweep(self, sid: str) -> str:
         """'missing', 'running' (left alone) or 'deleted'."""
+        if _bad_key(sid):
+            return "missing"
         with self._write() as c:
-            if c.execute(select(sweeps.c.id).where(sweeps.c.id == sid)).scalar() is None:
+            if c.execute(select(sweeps.c.id).where(sweeps.c.id == sid).with_for_update()).scalar() is None:
                 return "missing"
-            ids = [r for (r,) in c.execute(select(experiments.c.id).where(experiments.c.sweep_id == sid))]
-            running = c.execute(select(func.count()).select_from(experiments).where(
-                and_(experiments.c.sweep_id == sid, experiments.c.status == "running"))).scalar()
-            if running:
+            # lock the cells, so none is claimed between this check and the delete
+            rows = c.execute(select(experiments.c.id, experiments.c.status)
+                             .where(experiments.c.sweep_id == sid).with_for_update()).all()
+            ids = [r[0] for r in rows]
+            if any(r[1] == "running" for r in rows):
                 return "running"
             if ids:
                 self._delete_rows(c, ids)

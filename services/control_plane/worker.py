@@ -27,6 +27,7 @@ from services.control_plane.store import Store
 
 ENV_MARKER = "CDC_CP_RUN"  # "<store key>:<experiment id>", inherited by every process of the run
 ENV_NO_WATCHDOG = "CDC_CP_NO_WATCHDOG"  # tests only: do not exit when the parent dies
+ENV_DB_URL = "CDC_CP_DB_URL"  # the store's URL (kept out of argv: it may carry a password)
 
 
 class Worker:
@@ -194,30 +195,40 @@ class Worker:
         row = {"t": t, "completed": int(msg.get("completed", 0)), "tnct": tnct,
                "moved": int((pos != prev).sum()) if prev is not None and prev.shape == pos.shape else None,
                "connected": len(connected), "missing_intents": int(msg.get("missing_intents", 0))}
+        # The channel's UL-DL exchange counts of this step (attempted, delivered, lost_fbl, lost_deadline,
+        # not_answered), merged in by run_service; None when the channel did not report this step.
+        # Like batch rows (Metrics.add: rec.link.counts()) the row carries them, and the frame the totals.
+        for k, v in (msg.get("packets") or {}).items():
+            if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
+                row[k] = int(v)
+                self.packets[k] = self.packets.get(k, 0) + int(v)
         if msg.get("step_s") is not None:
             row["step_ms"] = round(float(msg["step_s"]) * 1e3, 4)
         completed_ids = msg.get("completed_ids")
         frame = {"t": t + 1, "positions": g.rc(pos).tolist(), "goals": g.rc(goals).tolist(), "connected": connected,
                  "completed": [] if completed_ids is None else np.asarray(completed_ids).tolist(), "tnct": tnct,
-                 "packets": {}}  # service mode reports packet totals in the final summary
+                 "packets": dict(self.packets)}
         self.store.record_step(self.eid, t, tnct, row, frame)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.control_plane.worker")
-    ap.add_argument("--db", required=True)
+    ap.add_argument("--db", default=None, help=f"the store's SQLAlchemy URL (default ${ENV_DB_URL})")
     ap.add_argument("--id", required=True)
     ap.add_argument("--data-dir", required=True)
     ap.add_argument("--maps-dir", default=None)
     ap.add_argument("--nice", type=int, default=0)
     args = ap.parse_args(argv)
+    db_url = args.db or os.environ.get(ENV_DB_URL)
+    if not db_url:
+        ap.error(f"--db or ${ENV_DB_URL} is required")
     if args.nice:
         try:
             os.nice(args.nice)
         except OSError:
             pass
     ppid = os.getppid()
-    store = Store(args.db, migrate=False)
+    store = Store(db_url, migrate=False)
     w = Worker(store, args.id, Path(args.data_dir), args.maps_dir)
     w.install_signals()
     threading.Thread(target=w.watchdog, args=(ppid,), daemon=True, name="watchdog").start()

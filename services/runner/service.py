@@ -17,6 +17,7 @@ import sys
 import threading
 import time
 import uuid
+from collections import deque
 from pathlib import Path
 from typing import Callable
 
@@ -222,6 +223,7 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
         deadline = time.monotonic() + 5
         while not want <= set(finals) and time.monotonic() < deadline:
             _drain(launch, finals, on_step, bar, recorder, timeout=0.1)
+        _emit_steps(finals, on_step, force=True)  # steps still waiting for the channel's counts
     finally:
         if bar:
             bar.close()
@@ -240,11 +242,42 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
     return summary
 
 
+# How long a world step message waits for the channel's counts of the same step before it is handed
+# on without them (they come from another process; without lockstep the world may close a step, e.g.
+# at its deadline, before the channel has published that step's counts).
+LINK_GRACE_S = 0.5
+
+
+def _emit_steps(finals, on_step, force: bool = False) -> None:
+    """Hand on the world's step messages in order, each with the channel's counts of its step
+    (``packets``; None if they did not come within :data:`LINK_GRACE_S`, or ``force``)."""
+    link = finals.setdefault("_link", {})
+    pending = finals.setdefault("_pending", deque())
+    now = time.monotonic()
+    done_t = None
+    while pending:
+        recv, msg = pending[0]
+        t = int(msg["t"])
+        if t not in link and not force and now - recv < LINK_GRACE_S:
+            break
+        pending.popleft()
+        msg["packets"] = link.pop(t, None)
+        done_t = t
+        if on_step is not None:
+            on_step(msg)
+    if done_t is not None:  # counts that came too late for their step
+        for t in [t for t in link if t <= done_t]:
+            del link[t]
+
+
 def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
     """Handle queued metrics. Per-step callbacks get the world's step message with the channel's
-    packet counts of that step merged in (``packets``), when the channel reported them."""
+    packet counts of that step merged in (``packets``), when the channel reported them; a step
+    whose counts have not arrived yet waits for them (at most :data:`LINK_GRACE_S`), and so do
+    the steps after it. Returns the last world step received."""
     last = None
     link = finals.setdefault("_link", {})
+    pending = finals.setdefault("_pending", deque())
     item = launch.node.get(timeout)
     while item is not None:
         kind, msg, recv_ns, key = item
@@ -255,13 +288,12 @@ def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
             elif src == "channel":
                 link[int(msg["t"])] = msg.get("counts", {})
             elif src == "world":
-                msg["packets"] = link.pop(int(msg["t"]), None)
+                pending.append((time.monotonic(), msg))
                 last = int(msg["t"])
                 if bar:
                     bar.update(1)
-                if on_step is not None:
-                    on_step(msg)
         item = launch.node.get(0)
+    _emit_steps(finals, on_step)
     return last
 
 
