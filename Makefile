@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: setup
-	.venv/bin/cdc run --mode service --controller reserve-astar --rch 0.5 --edge-processes 4
+	.venv/bin/cdc run --mode service --controller pibt --rch 0.5 --edge-processes 4
 
 test: setup
 	$(PY) -m pytest

@@ -60,4 +60,6 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
             for old in [k for k in goals if k <= t]:
                 del goals[old]
     stats["bad_messages"] = node.bad_messages
+    if hasattr(controller, "summary"):
+        stats["controller"] = controller.summary()
     return stats

@@ -131,7 +131,7 @@ def _lite(stats: dict) -> dict:
 
     out = {}
     for k, v in stats.items():
-        out[k] = v if k == "dl_latency_s" else percentiles_ms(v) if isinstance(v, list) else v
+        out[k] = v if k in ("dl_latency_s", "controller") else percentiles_ms(v) if isinstance(v, list) else v
     return out
 
 

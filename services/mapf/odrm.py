@@ -16,7 +16,10 @@ distance field). A search node expands only a *limited neighbourhood*:
   policies are cached per configuration);
 - when one group is the planner's whole agent set, the node is expanded by *operator
   decomposition*: one agent's move per expansion through intermediate nodes, so an A* over
-  ``5^k`` joint moves becomes a search with branching factor 5.
+  ``5^k`` joint moves becomes a search with branching factor 5. The order in which agents are
+  assigned may differ per branch (every joint move is still generated exactly once): an agent
+  whose cell the previous assignment took is assigned next, so a dead end (a displaced agent with
+  nowhere to go) shows at once; this is what keeps dense one-step problems tractable.
 
 A transition that collides adds the colliding agents to the collision set of its target and
 back-propagates it to every predecessor (M*), re-opening them with the larger neighbourhood.
@@ -37,9 +40,15 @@ individual optimal paths). Both objectives are solved optimally at ``epsilon = 1
 inflated heuristic ``epsilon > 1`` the cost is at most ``epsilon`` times optimal.
 
 **Anytime.** ``deadline`` is a ``time.perf_counter()`` value, checked at every expansion of
-every (sub-)planner. On timeout the search returns the best partial plan: the path to the
-top-level configuration reached so far with the least ``g + h`` (ties: the deepest), flagged
-``timed_out``; if no configuration beyond the start was reached it returns no plan.
+every (sub-)planner and during back-propagation; the search stops a little before it (6 % of the
+budget, at most 5 ms) to build the answer and free its graph. On timeout it returns the best
+partial plan (status "partial"): the path to the top-level configuration reached so far with the
+least ``g + h`` (ties: the deepest). If the top level had not reached step 1 yet, the partial plan
+is one step assembled from what is known: each group of the start node's collision set takes the
+step its sub-planner found (its cached policy, or the first step of its own best partial plan) or
+waits, the other agents follow their policies, and colliding moves are cancelled until the step is
+collision-free. :func:`solve_deepening` solves windows ``W = 1, 2, ...`` in turn within one
+budget and keeps the deepest one solved.
 """
 from __future__ import annotations
 
@@ -47,7 +56,7 @@ import gc
 import heapq
 import itertools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -58,9 +67,6 @@ BIG = 2**29  # distances at or above this are unreachable (heuristics.UNREACHABL
 
 class _Timeout(Exception):
     pass
-
-
-_graveyard: list = []  # the last solve's planners, freed when the next solve starts
 
 
 @dataclass
@@ -214,6 +220,7 @@ class _Planner:
         self._sub_idx: dict[int, list[int]] = {}
         self._policy = [dict() for _ in self.agents]
         self.best = None  # best configuration reached by the current search (anytime)
+        self.heap = None
         self.root_key = None  # start of the current / last search
 
     # -------------------------------------------------------------- helpers
@@ -321,7 +328,7 @@ class _Planner:
         root.parent = None
         root.sid = sid
         root.ver += 1
-        heap = []
+        heap = self.heap = []  # on the planner: freed with the graph when the solve ends
         tl = self.tail(root)
         heap.append((tl if tl is not None else eps * root.h, root.h, next(ctx.counter), root, root.ver))
         self.best = None
@@ -510,7 +517,6 @@ def solve(moves, dists: Sequence, starts: Sequence[int], goals: Sequence[int], e
     t_start = time.perf_counter()
     if budget_s is not None:
         deadline = t_start + budget_s if deadline is None else min(deadline, t_start + budget_s)
-    _graveyard.clear()  # free the previous solve's search graph now, inside this solve's budget
     if epsilon < 1.0:
         raise ValueError("epsilon must be >= 1")
     k = len(starts)
@@ -519,8 +525,8 @@ def solve(moves, dists: Sequence, starts: Sequence[int], goals: Sequence[int], e
     if len(set(starts)) != k:
         raise ValueError("starts must be distinct cells")
     search_deadline = deadline
-    if deadline is not None:  # keep a little time for building the answer after the search stops
-        search_deadline = deadline - min(2e-3, max(2e-4, 0.05 * (deadline - t_start)))
+    if deadline is not None:  # keep time for building the answer and freeing the graph
+        search_deadline = deadline - min(5e-3, max(2e-4, 0.06 * (deadline - t_start)))
     ctx = _Ctx(moves, dists, goals, [list(map(int, p)) for p in ext], horizon, epsilon, search_deadline)
     if k == 0:
         return OdrmResult("solved", [], 0.0, 0, 0.0)
@@ -534,10 +540,15 @@ def solve(moves, dists: Sequence, starts: Sequence[int], goals: Sequence[int], e
     try:
         return _run(ctx, top, starts, k, t_start)
     finally:
-        # Break the only reference cycle (planner <-> context) and keep the graph until the next solve
-        # starts: freeing a large graph takes a while, and that time belongs to no step's answer.
-        _graveyard.append(ctx.planners)
+        # Free the search graph now, with the collector still off: freeing is cheaper than having
+        # the collector walk hundreds of thousands of live objects on its next pass, and it stays
+        # inside the budget (the search stops a little before the deadline for this). The planner
+        # <-> context link is the graph's only reference cycle.
+        for p in ctx.planners.values():
+            p.nodes = None
+            p.heap = None
         ctx.planners = {}
+        del top
         if gc_was:
             gc.enable()
 

@@ -75,9 +75,15 @@ class CloudLink:
         ul_ok[list(delivered_ul)] = True
         row = {"connected": int(got.sum()), "ul_granted": int(granted.sum()), "ul_ok": int(ul_ok.sum()),
                "dl_granted": int(answer_mask.sum()), "dl_ok": int(got.sum())}
+        report = getattr(self.cloud, "step_report", None)
+        if report is not None and answer_mask.any():
+            # The planner's own per-step report (e.g. ODrM*: ran, windows, |V|, timeouts).
+            row.update({f"cloud_{k}": v for k, v in report().items() if isinstance(v, (int, float, bool))})
         return LinkStep(final, got, granted, ul_ok, answer_mask, got, row, ch.step_record())
 
     def summary(self) -> dict:
         out = {"packets": dict(self.totals)}
         out["packets"].update(self.channel.link_totals())
+        if hasattr(self.cloud, "summary"):
+            out["cloud"] = self.cloud.summary()
         return out

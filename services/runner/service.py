@@ -329,6 +329,8 @@ def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: Launch) -> dict:
     summary["messages"] = {"intents_sent": sent, "intents_on_time": int(world.get("intents_on_time", 0)),
                            "intents_late": int(world.get("late_intents", 0)),
                            "unaccounted": max(0, sent - got) if sent else None}
+    if "controller" in cl:
+        summary["cloud"] = cl["controller"]
     summary["faults"] = world["faults"]
     summary["bad_messages"] = {"world": world["bad_messages"], "channel": ch.get("bad_messages", 0),
                                "cloud": cl.get("bad_messages", 0)}
