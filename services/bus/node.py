@@ -42,7 +42,10 @@ class Node:
                 self._pubs[key] = self.session.declare_publisher(key, congestion_control=BLOCK)
 
     def publish(self, key: str, kind: str, **fields) -> int:
-        data = schemas.encode(kind, **fields)
+        return self.publish_raw(key, schemas.encode(kind, **fields))
+
+    def publish_raw(self, key: str, data: bytes) -> int:
+        """Publish already-encoded bytes (encode a whole fan-out first, then send it in one go)."""
         pub = self._pubs.get(key)
         if pub is None:
             pub = self.session.declare_publisher(key, congestion_control=BLOCK)

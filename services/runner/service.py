@@ -33,8 +33,7 @@ from services.runner.controllers import CONTROLLERS
 from services.runner.summary import percentiles_ms
 
 READY_TIMEOUT_S = 60.0
-EDGE_ZENOH_RUNTIME = ("(rx: (handover: app), net: (handover: app), acc: (handover: app), "
-                      "tx: (handover: app), app: (worker_threads: 1))")
+EDGE_NICE = 5
 
 
 class ServiceError(RuntimeError):
@@ -100,12 +99,13 @@ class Launch:
         r = edge_partition(self.cfg.agents, self.cfg.edge_processes)[k]
         argv = edge_argv(self.cfg, str(self.run_dir / "config.json"), self.child_endpoint or self.endpoint,
                          self.run_id, k, f"{r.start}-{r.stop - 1}", self.bus_config)
+        # (A reduced ZENOH_RUNTIME, 9 -> 4 threads, was tried: an idle edge then burned ~8 ms of
+        # CPU per second instead of ~4, so edges keep zenoh's default runtime.)
         env = None
-        if "ZENOH_RUNTIME" not in os.environ:
-            # Fewer zenoh threads per edge process (9 -> 5): with dozens of edges on a few
-            # cores the context switches, not the bytes, are what costs (notes/zenoh.md).
-            env = {**os.environ, "ZENOH_RUNTIME": EDGE_ZENOH_RUNTIME}
-        self._spawn("edge", f"edge/{k}", [], [sys.executable, "-m", "edge_agent", *argv], env=env)
+        # Edges run at a lower CPU priority than the world, channel and router: when dozens of them
+        # wake on one step's observations they must not preempt the world still publishing them.
+        self._spawn("edge", f"edge/{k}", [], ["nice", "-n", str(EDGE_NICE), sys.executable, "-m", "edge_agent", *argv],
+                    env=env)
 
     def start_cloud(self) -> None:
         self._spawn("cloud", "cloud", [])

@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from services.bus.keys import edge_partition
+from services.bus import schemas
 from services.bus.node import Node
 from services.bus.timing import StepTiming, remaining_s, sleep_until
 from services.runner.batch import StepRecord, build_world
@@ -85,11 +86,14 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
                 t0 += lag
             sleep_until(t0)
         obs = env.observe()
+        batch = []
         for k, r in enumerate(parts):
             sub = obs.slice(r.start, r.stop)
-            node.publish(keys.obs(k), "obs", t=t, t0=t0, ids=sub.agent_ids, pos=sub.positions, goals=sub.goals,
-                         fov=sub.fov, goal_vec=sub.goal_vec, coords=sub.coords, mask=sub.mask,
-                         peer_ptr=sub.peer_ptr, peers=sub.peers, peer_pos=sub.peer_pos)
+            batch.append(schemas.encode("obs", t=t, t0=t0, ids=sub.agent_ids, pos=sub.positions, goals=sub.goals,
+                                        fov=sub.fov, goal_vec=sub.goal_vec, coords=sub.coords, mask=sub.mask,
+                                        peer_ptr=sub.peer_ptr, peers=sub.peers, peer_pos=sub.peer_pos))
+        for k, data in enumerate(batch):  # encode first, then send the whole fan-out at once
+            node.publish_raw(keys.obs(k), data)
         # After the observations (the edges' critical path): positions for the radio, goals for
         # the task manager.
         node.publish(keys.state, "state", t=t, t0=t0, pos=env.pos, goals=env.goals,
