@@ -88,7 +88,7 @@ def time_episode(map_name: str, maps_dir: str | None, agents: int, seed: int, fo
 def measure_memory(maps_dir: str | None, seed: int) -> dict:
     """Peak RSS of a child ``cdc run`` (batch, local-astar, N=256 on den312d).
 
-    A short run first fills numba's on-disk cache, so the measured child loads compiled kernels
+    The same run first fills numba's on-disk cache, so the measured child loads compiled kernels
     instead of running LLVM (compilation alone peaks ~100 MB higher; it happens once per
     checkout, not per run)."""
     argv = ["run", "--map", MEMORY_MAP, "--agents", str(MEMORY_AGENTS), "--steps", str(HORIZON), "--seed", str(seed),
@@ -103,8 +103,9 @@ def measure_memory(maps_dir: str | None, seed: int) -> dict:
             "s = json.loads(buf.getvalue()) if rc == 0 else None\n"
             "print(json.dumps({'rc': rc, 'maxrss_kb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,\n"
             "                  'tnct': s and s['tnct'], 'wall_s': s and s['wall_s']}))\n")
-    warm = [a if a != str(HORIZON) else "2" for a in argv]
-    subprocess.run([sys.executable, "-m", "services.cli", *warm], capture_output=True, text=True, timeout=600)
+    # The same run once before (not just a few steps): every kernel that the measured run reaches is
+    # then compiled and cached, even if another process left numba's cache index stale.
+    subprocess.run([sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True, timeout=600)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     if p.returncode != 0 or not p.stdout.strip():
         err = (p.stderr.strip().splitlines() or ["no output"])[-1]
