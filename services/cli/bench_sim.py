@@ -101,10 +101,13 @@ def measure_memory(maps_dir: str | None, seed: int) -> dict:
             "with contextlib.redirect_stdout(buf):\n"
             f"    rc = main({argv!r})\n"
             "s = json.loads(buf.getvalue()) if rc == 0 else None\n"
-            "print(json.dumps({'rc': rc, 'maxrss_kb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,\n"
+            # VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the forked parent, so a
+            # child of a big process (a long pytest run) would report the parent's peak.
+            "hwm = [int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmHWM:')]\n"
+            "print(json.dumps({'rc': rc, 'maxrss_kb': hwm[0] if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,\n"
             "                  'tnct': s and s['tnct'], 'wall_s': s and s['wall_s']}))\n")
-    # The same run once before (not just a few steps): every kernel that the measured run reaches is
-    # then compiled and cached, even if another process left numba's cache index stale.
+    # The same run once before: every kernel the measured run reaches is then compiled and in numba's
+    # on-disk cache, so the measurement is the run's memory, not the one-time compilation's.
     subprocess.run([sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True, timeout=600)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     if p.returncode != 0 or not p.stdout.strip():
