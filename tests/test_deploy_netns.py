@@ -17,19 +17,12 @@ import pytest
 from deploy.netns import netns_support, run_across_namespaces
 from services.runner.batch import run_batch
 from services.runner.config import RunConfig
+from tests.helpers import pids_gone
 
 _WHY = netns_support()
 pytestmark = [pytest.mark.timeout(180), pytest.mark.skipif(_WHY is not None, reason=f"needs network namespaces: {_WHY}")]
 
 
-def _gone(pids):
-    for pid in pids:
-        try:
-            if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
-                return False
-        except psutil.NoSuchProcess:
-            pass
-    return True
 
 
 def _namespaces() -> str:
@@ -78,7 +71,7 @@ def test_run_across_namespaces_with_delay_tls_acl(tmp_path):
     # Processes ran in the namespaces (not the root one), and are all gone now, namespaces too.
     assert len(seen["ns_pids"]) >= 5  # router, world, channel, 2 edges (+ relays)
     time.sleep(0.2)
-    assert _gone(seen["pids"]) and _gone(d["router_pids"]) and _gone(d["relay_pids"]) and _gone(seen["ns_pids"])
+    assert pids_gone(seen["pids"]) and pids_gone(d["router_pids"]) and pids_gone(d["relay_pids"]) and pids_gone(seen["ns_pids"])
     left = _namespaces()
     assert not any(ns in left for ns in seen["ns"]), left
 

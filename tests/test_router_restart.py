@@ -15,18 +15,11 @@ from services.bus.session import free_port
 from services.recorder.mcap_writer import read_json
 from services.runner.config import RunConfig
 from services.runner.service import run_service
+from tests.helpers import pids_gone
 
 pytestmark = pytest.mark.timeout(180)
 
 
-def _gone(pids):
-    for pid in pids:
-        try:
-            if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
-                return False
-        except psutil.NoSuchProcess:
-            pass
-    return True
 
 
 def test_router_restart_mid_run_processes_reconnect(tmp_path):
@@ -67,4 +60,4 @@ def test_router_restart_mid_run_processes_reconnect(tmp_path):
     states = read_json(s["recording"], "/world/state")
     assert max(st["t"] for st in states) == 50
     time.sleep(0.2)
-    assert _gone(seen["pids"]) and _gone(router.pids)
+    assert pids_gone(seen["pids"]) and pids_gone(router.pids)

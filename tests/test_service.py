@@ -16,19 +16,11 @@ from services.runner.batch import run_batch
 from services.runner.config import RunConfig
 from services.runner.controllers import CONTROLLERS
 from services.runner.service import run_service
+from tests.helpers import pids_gone
 
 pytestmark = pytest.mark.timeout(240)
 
 
-def _gone(pids):
-    for pid in pids:
-        if psutil.pid_exists(pid):
-            try:
-                if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
-                    return False
-            except psutil.NoSuchProcess:
-                pass
-    return True
 
 
 def test_lockstep_reproduces_batch_local(tmp_path):
@@ -87,7 +79,7 @@ def test_clean_shutdown_and_edge_fault(tmp_path):
     assert s["deadline_misses"] >= 5
     # Every child process is gone (reaped by PID).
     time.sleep(0.2)
-    assert _gone(seen["pids"]) and _gone(seen["pids2"])
+    assert pids_gone(seen["pids"]) and pids_gone(seen["pids2"])
     # Agents of edge/1 (ids 8..15) stood still while it was down.
     states = read_json(s["recording"], "/world/state")
     by_t = {st["t"]: st for st in states}
@@ -161,4 +153,4 @@ def test_short_soak_64_edge_processes(tmp_path):
     assert s["deadline_misses"] <= 40, s["deadline_breakdown"]
     assert time.monotonic() - t0 < 200
     time.sleep(0.3)
-    assert len(pids["all"]) == 66 and _gone(pids["all"])
+    assert len(pids["all"]) == 66 and pids_gone(pids["all"])

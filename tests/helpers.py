@@ -1,0 +1,15 @@
+"""Small helpers shared by the process-level tests."""
+from __future__ import annotations
+
+import psutil
+
+
+def pids_gone(pids) -> bool:
+    """True when none of ``pids`` is a live process (reaped, or at most a zombie)."""
+    for pid in pids:
+        try:
+            if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                return False
+        except psutil.NoSuchProcess:
+            pass
+    return True
