@@ -56,7 +56,9 @@ def run_edge(node: Node, edge_index: int, agent_ids: range, controller, grid: Gr
         elif (kind, t) in buffered:
             return buffered.pop((kind, t))
         while True:
-            wait = remaining_s(deadline_ns)
+            # No deadline: block on the inbox (a message, quit included, wakes us at once). Long
+            # slices keep dozens of idle edges from waking the CPU 20 times a second each.
+            wait = remaining_s(deadline_ns, default=IDLE_WAIT_S)
             if wait == 0.0 and deadline_ns is not None:
                 return None
             item = node.get(wait if wait is not None else 0.05)
@@ -127,6 +129,9 @@ def run_edge(node: Node, edge_index: int, agent_ids: range, controller, grid: Gr
         pass
     stats["bad_messages"] = node.bad_messages
     return stats
+
+
+IDLE_WAIT_S = 0.5
 
 
 class _Quit(Exception):
