@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-MAPS_DIR = SHARED / "maps"
+from tests.helpers import MAPS_DIR, SHARED  # noqa: E402  (one definition of where shared/ is)
+
 SCEN_DIR = SHARED / "scen"
 GEN_MAP = "gen:random:32x32:0.2:seed=1"
 

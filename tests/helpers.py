@@ -1,7 +1,13 @@
 """Small helpers shared by the process-level tests."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import psutil
+
+# CI clones the repo with shared/ beside it; tests that need the benchmark files skip without them.
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+MAPS_DIR = SHARED / "maps"
 
 
 def pids_gone(pids) -> bool:

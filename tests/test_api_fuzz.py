@@ -4,7 +4,6 @@ a 5xx. (Driven through Hypothesis directly: schemathesis' pytest plugin does not
 pytest 9.)"""
 from __future__ import annotations
 
-from pathlib import Path
 
 import pytest
 
@@ -16,7 +15,7 @@ from schemathesis.checks import not_a_server_error  # noqa: E402
 
 from services.control_plane.serverproc import ServerProcess  # noqa: E402
 
-MAPS = Path("/work/shared/maps")
+from tests.helpers import MAPS_DIR as MAPS
 EXAMPLES = 30
 
 

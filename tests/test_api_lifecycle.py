@@ -15,9 +15,8 @@ import pytest
 
 from services.control_plane.serverproc import ServerProcess
 
-MAPS = Path(__file__).resolve().parents[1].parent / "shared" / "maps"
-if not MAPS.is_dir():
-    MAPS = Path("/work/shared/maps")
+from tests.helpers import MAPS_DIR as MAPS
+
 SMALL = {"map": "gen:random:16x16:0.1:seed=2", "agents": 8, "steps": 40, "seed": 1}
 TERMINAL = {"completed", "failed", "stopped", "interrupted"}
 

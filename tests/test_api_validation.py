@@ -2,14 +2,13 @@
 are 404; conflicts are 409; with a token, mutating endpoints need it. Real server, real SQLite."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import httpx
 import pytest
 
 from services.control_plane.serverproc import ServerProcess
 
-MAPS = Path("/work/shared/maps")
+from tests.helpers import MAPS_DIR as MAPS
 OK = {"map": "gen:random:16x16:0.1:seed=2", "agents": 4, "steps": 5}
 
 
