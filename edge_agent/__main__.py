@@ -7,6 +7,7 @@ controllers): no JIT, no scipy, no web stack, so an edge process stays small (th
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import json
 import signal
@@ -60,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_term)
     stats: dict = {}
+    # Everything built so far lives for the whole run: keep it out of the cyclic GC's scans, so
+    # a full collection mid-run does not stall a step for milliseconds.
+    gc.collect()
+    gc.freeze()
     try:
         stats = run_edge(node, args.edge_index, agents, controller, grid, int(cfg["seed"]), timing,
                          has_cloud=args.cloud_mode != "none", cloud_mode=args.cloud_mode)

@@ -78,4 +78,4 @@ def final_logits(local: np.ndarray, cloud: np.ndarray, delivered: np.ndarray, mo
 
 
 def select(seed: int, obs: Observation, logits: np.ndarray, sample: bool) -> np.ndarray:
-    return select_actions(logits, obs.mask, sample, selection_uniforms(seed, obs))
+    return select_actions(logits, obs.mask, sample, selection_uniforms(seed, obs) if sample else None)

@@ -24,6 +24,8 @@ OCCUPIED_PENALTY = 0.25
 # Waiting is ranked between progress (d-1) and retreat (d+1).
 STAY_COST = 0.5
 STUCK_STEPS = 2
+_STAY_VEC = np.array([STAY_COST, 0, 0, 0, 0], np.float32)
+_PENALTY_VEC = np.array([0, OCCUPIED_PENALTY, OCCUPIED_PENALTY, OCCUPIED_PENALTY, OCCUPIED_PENALTY], np.float32)
 ESCAPE_P = 0.5
 
 
@@ -43,28 +45,34 @@ class LocalAStar:
         self._last_pos = np.full(n, -1, np.int64)
         self._last_move = np.zeros(n, bool)
         self._stuck = np.zeros(n, np.int64)
+        self._rows = np.arange(n)[:, None]
 
     def _refresh(self, goals: np.ndarray) -> None:
-        for k in np.flatnonzero(goals != self._goals):
-            self._dist[k] = self.cache.field(goals[k])
-        self._goals = goals.copy()
+        changed = goals != self._goals
+        if changed.any():  # (most steps: no new goal, two array ops)
+            for k in np.flatnonzero(changed):
+                self._dist[k] = self.cache.field(goals[k])
+            self._goals = goals.copy()
 
     def act(self, obs: Observation) -> np.ndarray:
+        # Few, whole-array operations: an edge runs this for a handful of agents per step, so
+        # the count of NumPy calls, not their size, is what it costs.
         self._refresh(obs.goals)
         nbr = self.grid.neighbors[obs.positions]  # (n, 5)
-        rows = np.arange(obs.n)[:, None]
+        rows = self._rows if len(self._rows) == obs.n else np.arange(obs.n)[:, None]
         d = self._dist[rows, np.maximum(nbr, 0)].astype(np.float32)
         d[nbr < 0] = np.float32(UNREACHABLE)
-        d[:, 0] += STAY_COST
         f = obs.fov.shape[-1] // 2
         occupied = obs.fov[:, 1, [f, f - 1, f + 1, f, f], [f, f, f, f - 1, f + 1]] > 0  # centre, up, down, left, right
-        occupied[:, 0] = False
-        d += OCCUPIED_PENALTY * occupied
+        d += _STAY_VEC + _PENALTY_VEC * occupied  # waiting costs STAY_COST; the centre is never "occupied"
         # Deadlock escape from the robot's own history.
         same = (obs.positions == self._last_pos) & self._last_move
         self._stuck = np.where(same, self._stuck + 1, 0)
-        u = keyed_uniforms(self._seed, 5, obs.t, obs.agent_ids, 5)
-        escape = (self._stuck >= STUCK_STEPS) & (u[:, 0] < ESCAPE_P)
+        stuck = self._stuck >= STUCK_STEPS
+        escape = stuck
+        if stuck.any():  # (the draw is keyed, so skipping it when nobody is stuck changes nothing)
+            u = keyed_uniforms(self._seed, 5, obs.t, obs.agent_ids, 5)
+            escape = stuck & (u[:, 0] < ESCAPE_P)
         if escape.any():
             free = (nbr[escape] >= 0) & ~occupied[escape]
             free[:, 0] = False

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from services.mapf.grid import Grid
-from services.mapf.heuristics import UNREACHABLE, DistanceCache, bfs_field
+from services.mapf.heuristics import UNREACHABLE, BitBFS, DistanceCache, bfs_field, bfs_field_numpy
 from services.mapf.maps import empty_map, maze_map, random_map
 from services.mapf.movingai import read_map
 
@@ -31,6 +31,40 @@ def test_bfs_equals_reference(grid):
         same = grid.component == grid.component[goal]
         assert (d[same] < UNREACHABLE).all() and (d[~same] == UNREACHABLE).all()
         assert d[goal] == 0
+
+
+@pytest.mark.parametrize("grid", [random_map(17, 23, 0.3, 1), maze_map(21, 21, 1, 3), empty_map(1, 9),
+                                  empty_map(9, 1), random_map(12, 12, 0.45, 2), random_map(64, 64, 0.2, 1)],
+                         ids=["random", "maze", "1x9", "9x1", "fragmented", "64x64"])
+def test_edge_bfs_variants_equal_the_compiled_one(grid):
+    """The edge runtime's BFS (bit-parallel, and the NumPy fallback) gives the same fields,
+    obstacles and other components included."""
+    bits = BitBFS(grid.neighbors, grid.width)
+    goals = list(np.random.default_rng(3).choice(grid.free_cells, 6, replace=False))
+    if grid.obstacles.any():
+        goals.append(int(np.flatnonzero(grid.obstacles.ravel())[0]))
+    for goal in goals:
+        want = field(grid, int(goal))
+        for bfs in (bits, bfs_field_numpy):
+            got = np.full(grid.size, -7, np.int32)
+            bfs(grid.neighbors, int(goal), got)
+            assert np.array_equal(got, want)
+
+
+def test_edge_cache_uses_the_bit_parallel_bfs():
+    g = random_map(20, 20, 0.2, 4)
+    c = DistanceCache(g, compiled=False)
+    assert isinstance(c._bfs, BitBFS)
+    goal = int(g.free_cells[5])
+    assert np.array_equal(c.field(goal), field(g, goal))
+
+
+def test_bit_bfs_refuses_a_table_that_is_not_a_grid():
+    g = random_map(6, 6, 0.0, 0)
+    nbr = g.neighbors.copy()
+    nbr[0, 4] = 7  # "right" of cell 0 pointing elsewhere
+    with pytest.raises(ValueError, match="4-connected"):
+        BitBFS(nbr, g.width)
 
 
 def test_bfs_from_an_obstacle_reaches_nothing():

@@ -25,6 +25,8 @@ class Node:
         self.inbox: "queue.Queue[tuple[str, dict, int, str]]" = queue.Queue()
         self.bad_messages = 0
         self.received = 0
+        self.handler_errors = 0
+        self.last_error: str | None = None
         self._pubs: dict[str, "zenoh.Publisher"] = {}
         self._subs = []
         self._alive: set[str] = set()
@@ -65,6 +67,29 @@ class Node:
                 return
             self.received += 1
             _inbox.put((msg["k"], msg, now, str(sample.key_expr)))
+
+        self._subs.append(self.session.declare_subscriber(key, on_sample))
+
+    def subscribe_callback(self, key: str, handler) -> None:
+        """Decode on zenoh's callback thread and call ``handler(kind, msg, recv_ns)`` right there.
+
+        For the step's critical path: handing every message to the main thread costs one more
+        thread wake-up per message, which on a loaded 2-core box is most of a fan-out's latency.
+        The handler must be quick and thread-safe. An exception in it is counted in
+        ``handler_errors`` (the last one kept in ``last_error``) and the message is dropped."""
+        def on_sample(sample):
+            now = time.time_ns()
+            try:
+                msg = schemas.decode(sample.payload.to_bytes())
+            except schemas.WireError:
+                self.bad_messages += 1
+                return
+            self.received += 1
+            try:
+                handler(msg["k"], msg, now)
+            except Exception as e:  # never let one message kill the subscriber
+                self.handler_errors += 1
+                self.last_error = f"{type(e).__name__}: {e}"
 
         self._subs.append(self.session.declare_subscriber(key, on_sample))
 

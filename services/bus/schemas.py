@@ -9,8 +9,8 @@ count and drop a bad message instead of crashing.
 Kinds and their fields (all batched: one message per process and phase):
 
 =========  ============================================================================
-obs        t, t0 (step start, wall ns), ids, pos, goals, fov, goal_vec, coords, mask,
-           peer_ptr, peers, peer_pos   (world -> one edge process)
+obs        t, t0 (step start, wall ns), fov_shape, rows, peers   (world -> one edge process;
+           packed, see :func:`encode_obs_batch`; ``decode`` adds ``obs``, an Observation)
 state      t, pos (N,), goals (N,), completed, done        (world -> channel, recorder)
 grants     t, ul_ids, ul_rbs, dl_budget                      (channel -> edges)
 ulb        t, edge, packets {agent: bytes}, sent_ns          (edge -> channel)
@@ -28,11 +28,11 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 
-VERSION = 1
+VERSION = 2  # 2: observations travel as packed per-agent rows (one buffer, not 11 arrays)
 MAX_MESSAGE_BYTES = 16 * 2**20
 
 REQUIRED = {
-    "obs": ("t", "t0", "ids", "pos", "goals", "fov", "goal_vec", "coords", "mask", "peer_ptr", "peers", "peer_pos"),
+    "obs": ("t", "t0", "fov_shape", "rows", "peers"),
     "state": ("t", "pos", "goals", "completed", "done"),
     "grants": ("t", "ul_ids", "ul_rbs"),
     "ulb": ("t", "edge", "packets"),
@@ -50,10 +50,13 @@ class WireError(ValueError):
     """An undecodable, oversized, wrong-version or wrong-kind message."""
 
 
+def _ext(a: np.ndarray) -> msgpack.ExtType:
+    return msgpack.ExtType(1, msgpack.packb((a.dtype.str, a.shape, a.tobytes()), use_bin_type=True))
+
+
 def _default(obj):
     if isinstance(obj, np.ndarray):
-        a = np.ascontiguousarray(obj)
-        return msgpack.ExtType(1, msgpack.packb((a.dtype.str, a.shape, a.tobytes()), use_bin_type=True))
+        return _ext(obj)
     if isinstance(obj, np.generic):
         return obj.item()
     raise TypeError(f"cannot encode {type(obj).__name__}")
@@ -69,6 +72,9 @@ def _ext_hook(code, data):
 def encode(kind: str, **fields) -> bytes:
     if kind not in REQUIRED:
         raise ValueError(f"unknown message kind {kind!r}")
+    for name, value in fields.items():  # top-level arrays framed here: no call back from msgpack
+        if type(value) is np.ndarray:
+            fields[name] = _ext(value)
     fields["v"] = VERSION
     fields["k"] = kind
     return msgpack.packb(fields, default=_default, use_bin_type=True)
@@ -91,4 +97,73 @@ def decode(data: bytes, expect: str | None = None) -> dict:
     missing = [f for f in REQUIRED[kind] if f not in msg]
     if missing:
         raise WireError(f"{kind} message lacks field {missing[0]!r}")
+    if kind == "obs":
+        msg["obs"] = _unpack_obs(msg)
     return msg
+
+
+# ---------------------------------------------------------------- observations, packed
+# An edge's observations are a block of contiguous agents, so the world lays every agent's
+# fixed-size fields out as one structured row and each edge's message is two slices of two
+# buffers: its rows and its agents' FOV peers (id, cell). Encoding 64 edges' messages then costs
+# ~0.2 ms instead of ~2 ms for 11 separately framed arrays each.
+_OBS_DTYPES: dict[tuple, np.dtype] = {}
+_PEER_DTYPE = np.dtype("<i8")
+
+
+def obs_row_dtype(fov_shape) -> np.dtype:
+    key = tuple(int(x) for x in fov_shape)
+    dt = _OBS_DTYPES.get(key)
+    if dt is None:
+        dt = np.dtype([("id", "<i8"), ("pos", "<i8"), ("goal", "<i8"), ("fov", "<f4", key),
+                       ("goal_vec", "<f4", (2,)), ("coords", "<f4", (2,)), ("mask", "?", (5,)),
+                       ("npeers", "<i4")])
+        _OBS_DTYPES[key] = dt
+    return dt
+
+
+def encode_obs_batch(t: int, t0: int, obs, parts) -> list[bytes]:
+    """One ``obs`` message per contiguous block of agents (``parts``: ranges over ``obs`` rows)."""
+    fov_shape = list(obs.fov.shape[1:])
+    rows = np.empty(obs.n, obs_row_dtype(fov_shape))
+    rows["id"], rows["pos"], rows["goal"] = obs.agent_ids, obs.positions, obs.goals
+    rows["fov"], rows["goal_vec"], rows["coords"], rows["mask"] = obs.fov, obs.goal_vec, obs.coords, obs.mask
+    ptr = obs.peer_ptr
+    rows["npeers"] = np.diff(ptr)
+    peer_pos = obs.peer_pos if obs.peer_pos is not None else np.full(len(obs.peers), -1, np.int64)
+    peers = np.empty((len(obs.peers), 2), _PEER_DTYPE)
+    peers[:, 0], peers[:, 1] = obs.peers, peer_pos
+    out = []
+    for r in parts:
+        a, b = int(ptr[r.start]), int(ptr[r.stop])
+        out.append(msgpack.packb({"v": VERSION, "k": "obs", "t": int(t), "t0": int(t0), "fov_shape": fov_shape,
+                                  "rows": rows[r.start:r.stop].tobytes(), "peers": peers[a:b].tobytes()},
+                                 use_bin_type=True))
+    return out
+
+
+def _unpack_obs(msg: dict):
+    from services.mapf.controller import Observation
+
+    try:
+        fov_shape = [int(x) for x in msg["fov_shape"]]
+        if len(fov_shape) != 3 or min(fov_shape) < 1 or max(fov_shape) > 64:
+            raise ValueError
+        dt = obs_row_dtype(fov_shape)
+        raw, praw = msg["rows"], msg["peers"]
+        if not isinstance(raw, bytes) or not isinstance(praw, bytes):
+            raise ValueError
+    except (TypeError, ValueError):
+        raise WireError("obs message: bad fov_shape, rows or peers") from None
+    if len(raw) % dt.itemsize or len(praw) % (2 * _PEER_DTYPE.itemsize):
+        raise WireError(f"obs message: {len(raw)} row bytes or {len(praw)} peer bytes do not fit the layout")
+    # Read-only views into the message (no copies): controllers never write to observations.
+    rows = np.frombuffer(raw, dt)
+    peers = np.frombuffer(praw, _PEER_DTYPE).reshape(-1, 2)
+    npeers = rows["npeers"]
+    ptr = np.zeros(len(rows) + 1, np.int64)
+    np.cumsum(npeers, out=ptr[1:])
+    if ptr[-1] != len(peers) or (len(rows) and npeers.min() < 0):
+        raise WireError("obs message: peer counts do not match the peer list")
+    return Observation(int(msg["t"]), rows["id"], rows["pos"], rows["goal"], rows["fov"],
+                       rows["goal_vec"], rows["coords"], rows["mask"], ptr, peers[:, 0], peers[:, 1])

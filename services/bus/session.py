@@ -3,6 +3,7 @@
 Embedded default: the coordinating process (the launcher) opens a router on a free loopback
 port; every other process connects to it as a client. Multicast and gossip scouting are off,
 so nothing is discovered beyond the endpoints given (and no traffic leaves loopback).
+Shared memory is off (see :meth:`BusConfig.to_zenoh`).
 Reliable messages use ``CongestionControl.BLOCK`` (the default, DROP, loses messages silently
 under load).
 """
@@ -34,6 +35,10 @@ class BusConfig:
             c.insert_json5("connect/endpoints", json.dumps(self.connect))
         c.insert_json5("scouting/multicast/enabled", "false")
         c.insert_json5("scouting/gossip/enabled", "false")
+        # Zenoh's shared-memory transport is on by default and moves every message above 3 KB
+        # through a 16 MB pool that each receiver maps: with 64 edge processes that is 16 MB of
+        # RSS per edge for no gain at our message sizes (a few KB), so it is off.
+        c.insert_json5("transport/shared_memory/enabled", "false")
         for k, v in self.extra.items():
             c.insert_json5(k, json.dumps(v))
         return c

@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import json
+import os
+import threading
+import time
 
 import numpy as np
 
@@ -46,13 +49,10 @@ class RunRecorder:
 class BusRecorder:
     """Service-mode recorder: every message in the run's key space to ``/bus/<key suffix>`` (raw
     wire bytes, log time = receive time), plus the public ``/world/*`` and ``/mac/*`` channels
-    decoded from the world's and the channel's per-step metrics. A zenoh callback only queues;
-    a writer thread writes and flushes, so the bus is never held up by the disk."""
+    decoded from the world's and the channel's per-step metrics. Zenoh queues the samples; a
+    writer thread writes and flushes, so the bus is never held up by the disk."""
 
     def __init__(self, path, cfg, node, keys):
-        import queue
-        import threading
-
         from services.mapf.maps import resolve_map
 
         self.grid = resolve_map(cfg.map, cfg.maps_dir)
@@ -60,43 +60,58 @@ class BusRecorder:
         g = self.grid
         self.rec.write_json("/world/map", {"height": g.height, "width": g.width,
                                            "obstacles": np.argwhere(g.obstacles).tolist(), "name": g.name})
-        self._q: "queue.Queue" = queue.Queue()
         self._prefix = keys.root + "/"
         self.messages = 0
+        # Samples wait in zenoh's own FIFO (no Python wake-up per message on the router's
+        # process); a low-priority writer thread drains it in batches. The log time is the time
+        # the router stamped on the sample as it passed (zenoh timestamping), so batching does
+        # not blur it; the drain time is the fallback for an unstamped sample.
+        import zenoh
 
-        def on_sample(sample, q=self._q):
-            import time as _t
-
-            q.put((str(sample.key_expr), sample.payload.to_bytes(), _t.time_ns()))
-
-        self._sub = node.session.declare_subscriber(keys.everything, on_sample)
+        self._sub = node.session.declare_subscriber(keys.everything, zenoh.handlers.FifoChannel(RECORDER_FIFO))
         self._thread = threading.Thread(target=self._loop, name="bus-recorder", daemon=True)
         self._stop = False
         self._thread.start()
 
     def _loop(self) -> None:
-        import queue
-
         from services.bus import schemas
 
+        try:  # this thread only: the recorder yields the CPU to the step's critical path
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), RECORDER_NICE)
+        except (OSError, AttributeError):
+            pass
         while True:
-            try:
-                key, data, ns = self._q.get(timeout=0.1)
-            except queue.Empty:
-                if self._stop:
-                    return
-                continue
-            topic = "/bus/" + key[len(self._prefix):] if key.startswith(self._prefix) else "/bus/" + key
-            self.rec.write_raw(topic, data, "msgpack", ns)
-            self.messages += 1
-            if key.endswith("/metrics"):
+            n = 0
+            while True:
                 try:
-                    msg = schemas.decode(data, "metrics")
-                except schemas.WireError:
-                    continue
-                self._public(msg, ns)
-            if self._q.empty():
+                    sample = self._sub.try_recv()
+                except Exception:  # zenoh.ZError: empty and closed (the session is gone)
+                    self.rec.flush()
+                    return
+                if sample is None:
+                    break
+                n += 1
+                self._write(sample, schemas)
+            if n:
                 self.rec.flush()
+            elif self._stop:
+                return
+            time.sleep(RECORDER_DRAIN_S)
+
+    def _write(self, sample, schemas) -> None:
+        key = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        ts = sample.timestamp
+        ns = _ntp64_ns(ts) if ts is not None else time.time_ns()
+        topic = "/bus/" + key[len(self._prefix):] if key.startswith(self._prefix) else "/bus/" + key
+        self.rec.write_raw(topic, data, "msgpack", ns)
+        self.messages += 1
+        if key.endswith("/metrics"):
+            try:
+                msg = schemas.decode(data, "metrics")
+            except schemas.WireError:
+                return
+            self._public(msg, ns)
 
     def _public(self, msg: dict, ns: int) -> None:
         g = self.grid
@@ -121,10 +136,20 @@ class BusRecorder:
             self.rec.write_json("/faults", {k: v for k, v in msg.items() if k not in ("v", "k")}, ns)
 
     def close(self) -> None:
+        self._stop = True  # the writer drains what is queued, then returns
+        self._thread.join(timeout=30)
         try:
             self._sub.undeclare()
         except Exception:
             pass
-        self._stop = True
-        self._thread.join(timeout=10)
         self.rec.close()
+
+
+RECORDER_FIFO = 1 << 17  # samples; at ~130 per step that is minutes of slack before zenoh would block
+RECORDER_DRAIN_S = 0.05
+RECORDER_NICE = 10
+
+
+def _ntp64_ns(ts) -> int:
+    """A zenoh timestamp (its NTP64 time counts from the Unix epoch) -> Unix ns."""
+    return int(ts.get_time_as_ntp64().as_nanos())

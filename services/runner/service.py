@@ -36,6 +36,16 @@ READY_TIMEOUT_S = 60.0
 EDGE_NICE = 5
 
 
+def _batch_scheduling(pid: int) -> None:
+    """SCHED_BATCH: the kernel does not let a waking edge preempt the running router or world
+    (no wake-up preemption), it runs them as soon as a core is free. With dozens of edges waking
+    on one step's observations, preemption would starve the router still sending that fan-out."""
+    try:
+        os.sched_setscheduler(pid, os.SCHED_BATCH, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass  # not Linux, or not permitted: plain nice still applies
+
+
 class ServiceError(RuntimeError):
     pass
 
@@ -106,6 +116,7 @@ class Launch:
         # wake on one step's observations they must not preempt the world still publishing them.
         self._spawn("edge", f"edge/{k}", [], ["nice", "-n", str(EDGE_NICE), sys.executable, "-m", "edge_agent", *argv],
                     env=env)
+        _batch_scheduling(self.procs[f"edge/{k}"].pid)
 
     def start_cloud(self) -> None:
         self._spawn("cloud", "cloud", [])
@@ -329,6 +340,11 @@ def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: Launch) -> dict:
     summary["messages"] = {"intents_sent": sent, "intents_on_time": int(world.get("intents_on_time", 0)),
                            "intents_late": int(world.get("late_intents", 0)),
                            "unaccounted": max(0, sent - got) if sent else None}
+    edge_stats = [f.get("stats", {}) for k, f in finals.items() if k.startswith("edge/")]
+    per_step = [st["handler_cpu_s"] / st["steps"] for st in edge_stats if st.get("steps") and "handler_cpu_s" in st]
+    summary["edge_cpu_ms_per_step"] = round(1e3 * sum(per_step) / len(per_step), 3) if per_step else None
+    obs_lat = [st["obs_latency_s"]["mean"] for st in edge_stats if isinstance(st.get("obs_latency_s"), dict)]
+    summary["edge_obs_latency_ms_mean"] = round(1e3 * sum(obs_lat) / len(obs_lat), 3) if obs_lat else None
     if "controller" in cl:
         summary["cloud"] = cl["controller"]
     summary["faults"] = world["faults"]

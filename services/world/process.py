@@ -8,6 +8,8 @@ the run summary (the same builder as batch mode).
 """
 from __future__ import annotations
 
+import gc
+import threading
 import time
 
 import numpy as np
@@ -37,10 +39,13 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
     grid, env = build_world(cfg)
     keys = node.keys
     parts = edge_partition(cfg.agents, cfg.edge_processes)
-    node.subscribe(keys.intent_all)
+    intents = _Intents(cfg.agents)
+    node.subscribe_callback(keys.intent_all, intents.on_message)
     node.subscribe(keys.control)
     node.watch_alive()
     warmup()
+    gc.collect()
+    gc.freeze()  # long-lived state stays out of the cyclic GC's scans (no mid-run stalls)
     node.declare(keys.state, keys.metrics, *(keys.obs(k) for k in range(len(parts))))
     node.announce("world")
     metrics = Metrics(cfg, grid)
@@ -59,12 +64,10 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
 
     missing_intents = 0
     clock_slips: list[dict] = []
-    on_time_total = late_total = 0
     step_s: list[float] = []
     overhead_s: list[float] = []
     miss_steps = 0
     faults: list[dict] = []
-    pending: dict[int, list] = {}
     quit_requested = False
     t0 = start_ns
     for t in range(cfg.steps):
@@ -86,12 +89,7 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
                 t0 += lag
             sleep_until(t0)
         obs = env.observe()
-        batch = []
-        for k, r in enumerate(parts):
-            sub = obs.slice(r.start, r.stop)
-            batch.append(schemas.encode("obs", t=t, t0=t0, ids=sub.agent_ids, pos=sub.positions, goals=sub.goals,
-                                        fov=sub.fov, goal_vec=sub.goal_vec, coords=sub.coords, mask=sub.mask,
-                                        peer_ptr=sub.peer_ptr, peers=sub.peers, peer_pos=sub.peer_pos))
+        batch = schemas.encode_obs_batch(t, t0, obs, parts)
         for k, data in enumerate(batch):  # encode first, then send the whole fan-out at once
             node.publish_raw(keys.obs(k), data)
         # After the observations (the edges' critical path): positions for the radio, goals for
@@ -99,52 +97,22 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
         node.publish(keys.state, "state", t=t, t0=t0, pos=env.pos, goals=env.goals,
                      completed=env.episode.completed, done=False)
         published_ns = time.time_ns()
-        intent_ns: list[int] = []
-        actions = np.zeros(cfg.agents, np.int64)
-        connected = np.zeros(cfg.agents, bool)
-        got: set[int] = set()
-        compute = 0.0
-        dl_missed = 0
-        ul_missed = 0
         intent_deadline = timing.deadline_ns(t0, "intent")
-        late = 0
-        for msg in pending.pop(t, []):
-            on_time_total += 1
-            got.add(int(msg["edge"]))
-            _apply_intent(msg, actions, connected)
-        while True:
-            expected = {k for k in range(len(parts)) if f"edge/{k}" in node.alive()}
-            if expected <= got:
-                break
+        expected = {k for k in range(len(parts)) if f"edge/{k}" in node.alive()}
+        intents.begin(t, expected)
+        while not intents.complete.is_set():
             wait = remaining_s(intent_deadline)
             if wait == 0.0:
                 break
-            item = node.get(min(wait, 0.05))
-            if item is None:
-                continue
-            kind, msg, recv_ns, _ = item
-            if kind == "control" and msg["cmd"] == "quit":
+            intents.complete.wait(min(wait, 0.05))
+            if _quit_requested(node):
                 quit_requested = True
                 break
-            if kind != "intent":
-                continue
-            mt = int(msg["t"])
-            if mt > t:
-                pending.setdefault(mt, []).append(msg)
-                continue
-            if mt < t:
-                late += 1
-                late_total += 1
-                continue
-            got.add(int(msg["edge"]))
-            on_time_total += 1
-            intent_ns.append(recv_ns)
-            compute = max(compute, float(msg.get("compute_s", 0.0)))
-            dl_missed += int(msg.get("dl_late", 0))
-            ul_missed += int(msg.get("ul_late", 0))
-            _apply_intent(msg, actions, connected)
+            # An edge that left (or came back) changes whom the step waits for.
+            intents.expect({k for k in range(len(parts)) if f"edge/{k}" in node.alive()})
         if quit_requested:
             break
+        got, actions, connected, intent_ns, compute, dl_missed, ul_missed, late = intents.close()
         done_ns = time.time_ns()
         lost = [k for k in range(len(parts)) if k not in got]
         missing = int(sum(len(parts[k]) for k in lost))
@@ -167,14 +135,98 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
                      first_intent_ms=(min(intent_ns) - t0) / 1e6 if intent_ns else -1.0,
                      last_intent_ms=(max(intent_ns) - t0) / 1e6 if intent_ns else -1.0)
     summary = metrics.summary(env, wall_s=(time.time_ns() - start_ns) / 1e9)
-    summary["world"] = {"missing_intents": missing_intents, "late_intents": late_total,
-                        "intents_on_time": on_time_total, "step_s": step_s,
+    summary["world"] = {"missing_intents": missing_intents, "late_intents": intents.late_total,
+                        "intents_on_time": intents.on_time_total, "step_s": step_s,
                         "overhead_s": overhead_s, "miss_steps": miss_steps, "faults": faults,
                         "bad_messages": node.bad_messages, "stopped": quit_requested,
                         "clock_slips": clock_slips}
     summary["series"] = metrics.series
     node.publish(keys.metrics, "metrics", t=env.t, source="world", final=True, summary=summary)
     return summary
+
+
+def _quit_requested(node: Node) -> bool:
+    while True:
+        item = node.get(0)
+        if item is None:
+            return False
+        if item[0] == "control" and item[1]["cmd"] == "quit":
+            return True
+
+
+class _Intents:
+    """Collects one step's intents on zenoh's callback thread; ``complete`` is set once every
+    expected edge has answered, so the world's main thread wakes once per step, not once per
+    edge. Intents for a later step wait in ``pending``; those for a closed step count as late."""
+
+    def __init__(self, num_agents: int):
+        self.n = num_agents
+        self.lock = threading.Lock()
+        self.complete = threading.Event()
+        self.pending: dict[int, list] = {}
+        self.on_time_total = 0
+        self.late_total = 0
+        self.t = -1
+        self.open = False
+        self.late = 0  # late arrivals since the last close (charged to the step being closed)
+        self._reset()
+
+    def _reset(self) -> None:
+        self.actions = np.zeros(self.n, np.int64)
+        self.connected = np.zeros(self.n, bool)
+        self.got: set[int] = set()
+        self.expected: set[int] = set()
+        self.intent_ns: list[int] = []
+        self.compute = 0.0
+        self.dl_missed = self.ul_missed = 0
+
+    def begin(self, t: int, expected: set[int]) -> None:
+        with self.lock:
+            self._reset()
+            self.t, self.open = t, True
+            self.complete.clear()
+            for msg, recv_ns in self.pending.pop(t, []):
+                self._take(msg, recv_ns)
+            self.expected = expected
+            if expected <= self.got:
+                self.complete.set()
+
+    def expect(self, expected: set[int]) -> None:
+        with self.lock:
+            self.expected = expected
+            if expected <= self.got:
+                self.complete.set()
+
+    def on_message(self, kind: str, msg: dict, recv_ns: int) -> None:
+        if kind != "intent":
+            return
+        with self.lock:
+            mt = int(msg["t"])
+            if mt > self.t:
+                self.pending.setdefault(mt, []).append((msg, recv_ns))
+            elif mt < self.t or not self.open:
+                self.late += 1
+                self.late_total += 1
+            else:
+                self._take(msg, recv_ns)
+                if self.expected <= self.got:
+                    self.complete.set()
+
+    def _take(self, msg: dict, recv_ns: int) -> None:
+        self.got.add(int(msg["edge"]))
+        self.on_time_total += 1
+        self.intent_ns.append(recv_ns)
+        self.compute = max(self.compute, float(msg.get("compute_s", 0.0)))
+        self.dl_missed += int(msg.get("dl_late", 0))
+        self.ul_missed += int(msg.get("ul_late", 0))
+        _apply_intent(msg, self.actions, self.connected)
+
+    def close(self):
+        with self.lock:
+            self.open = False
+            late, self.late = self.late, 0
+            return (self.got, self.actions, self.connected, self.intent_ns, self.compute, self.dl_missed,
+                    self.ul_missed, late)
 
 
 def _apply_intent(msg: dict, actions: np.ndarray, connected: np.ndarray) -> None:
