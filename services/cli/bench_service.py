@@ -27,7 +27,9 @@ def bench_service(args) -> int:
     s = run_service(cfg, faults=sample)
     edge_rss = [v for k, v in rss.items() if k.startswith("edge/")]
     # Growth over the run, from the first sample after start-up (10 % into the run).
-    growth = max(((v[-1] - v[1]) / v[1] for v in rss.values() if len(v) >= 3), default=0.0)
+    growths = {k: (v[-1] - v[1]) / v[1] for k, v in rss.items() if len(v) >= 3}
+    worst = max(growths, key=growths.get, default=None)
+    growth = growths.get(worst, 0.0)
     lost_other = sum(s["bad_messages"].values()) + int(s["messages"]["unaccounted"] or 0)
     row = {
         "map": s["map"], "agents": s["agents"], "edge_processes": cfg.edge_processes, "steps": s["steps"],
@@ -38,8 +40,21 @@ def bench_service(args) -> int:
         "messages_lost_unmodelled": int(lost_other),
         "overhead_ms": s["latency"]["overhead"], "step_ms": s["latency"]["step"],
         "edge_rss_mb_max": round(max((max(v) for v in edge_rss), default=0.0), 1),
-        "rss_growth_max": round(growth, 4), "tnct": s["tnct"], "packets": s["packets"],
+        "rss_growth_max": round(growth, 4), "rss_growth_worst_process": worst,
+        "rss_mb": {k: [round(v[1], 1), round(v[-1], 1)] for k, v in rss.items() if not k.startswith("edge/")}, "tnct": s["tnct"], "packets": s["packets"],
     }
+    if args.ref_rounds > 0:
+        # The reference, after the run (never beside it): a bare fan-out/fan-in round over as many
+        # processes, one message of the run's observation size each.
+        from services.bench.fanout import bare_round
+        from services.bus.schemas import obs_row_dtype
+
+        per_edge = -(-cfg.agents // cfg.edge_processes)
+        payload = per_edge * (obs_row_dtype((3, cfg.fov, cfg.fov)).itemsize + 3 * 16) + 64
+        ref = bare_round(cfg.edge_processes, rounds=args.ref_rounds, payload_bytes=payload)
+        row["bare_round_ms"] = ref
+        if ref.get("p50"):
+            row["overhead_over_bare_round_p50"] = round(row["overhead_ms"]["p50"] / ref["p50"], 2)
     if args.json:
         print(json.dumps(row))
     else:
@@ -58,5 +73,7 @@ def add_bench_service(bsub) -> None:
     p.add_argument("--tpkt", type=float, default=0.1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--controller", default="local-astar")
+    p.add_argument("--ref-rounds", type=int, default=200,
+                   help="rounds of the bare zenoh fan-out/fan-in reference run after the soak (0: skip)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=bench_service)

@@ -78,6 +78,7 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
                 node.publish(keys.metrics, "metrics", source="fault", **fault)  # -> /faults in the recording
         if timing.lockstep:
             t0 = time.time_ns()
+            batch, state = _encode_step(env, t, t0, parts)
         else:
             t0 = start_ns + int(t * timing.tpkt * 1e9)
             lag = time.time_ns() - t0
@@ -87,15 +88,15 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
                 clock_slips.append({"t": t, "lag_ms": round(lag / 1e6, 2)})
                 start_ns += lag
                 t0 += lag
+            # The observations of step t depend only on the state after step t-1: build and
+            # encode them before the step starts, so at t0 the world only hands over bytes.
+            batch, state = _encode_step(env, t, t0, parts)
             sleep_until(t0)
-        obs = env.observe()
-        batch = schemas.encode_obs_batch(t, t0, obs, parts)
-        for k, data in enumerate(batch):  # encode first, then send the whole fan-out at once
+        for k, data in enumerate(batch):  # the whole fan-out in one burst
             node.publish_raw(keys.obs(k), data)
         # After the observations (the edges' critical path): positions for the radio, goals for
         # the task manager.
-        node.publish(keys.state, "state", t=t, t0=t0, pos=env.pos, goals=env.goals,
-                     completed=env.episode.completed, done=False)
+        node.publish_raw(keys.state, state)
         published_ns = time.time_ns()
         intent_deadline = timing.deadline_ns(t0, "intent")
         expected = {k for k in range(len(parts)) if f"edge/{k}" in node.alive()}
@@ -112,8 +113,11 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
             intents.expect({k for k in range(len(parts)) if f"edge/{k}" in node.alive()})
         if quit_requested:
             break
+        complete = intents.complete.is_set()
         got, actions, connected, intent_ns, compute, dl_missed, ul_missed, late = intents.close()
-        done_ns = time.time_ns()
+        # The step's inputs are complete when the last intent arrived (not when this thread got
+        # round to noticing); at a deadline, when the deadline passed.
+        done_ns = max(intent_ns) if complete and intent_ns else time.time_ns()
         lost = [k for k in range(len(parts)) if k not in got]
         missing = int(sum(len(parts[k]) for k in lost))
         missing_intents += missing
@@ -143,6 +147,13 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
     summary["series"] = metrics.series
     node.publish(keys.metrics, "metrics", t=env.t, source="world", final=True, summary=summary)
     return summary
+
+
+def _encode_step(env, t: int, t0: int, parts) -> tuple[list[bytes], bytes]:
+    batch = schemas.encode_obs_batch(t, t0, env.observe(), parts)
+    state = schemas.encode("state", t=t, t0=t0, pos=env.pos, goals=env.goals, completed=env.episode.completed,
+                           done=False)
+    return batch, state
 
 
 def _quit_requested(node: Node) -> bool:
