@@ -21,6 +21,7 @@ from .core import Belief, dl_packets, ul_peers
 
 def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, steps: int) -> dict:
     keys = node.keys
+    _warm(controller)
     controller.reset(grid, num_agents, DistanceCache(grid), seed)
     belief = Belief(num_agents)
     node.subscribe(keys.state)
@@ -63,3 +64,17 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
     if hasattr(controller, "summary"):
         stats["controller"] = controller.summary()
     return stats
+
+
+def _warm(controller) -> None:
+    """Plan once on a 4x4 map before announcing, so the controller's kernels are compiled (or
+    loaded from numba's cache) before step 0 instead of against its first two DL deadlines.
+    The caller resets the controller on the real map afterwards."""
+    from services.mapf.controller import CloudView
+    from services.mapf.maps import empty_map
+
+    g = empty_map(4, 4)
+    controller.reset(g, 2, DistanceCache(g), 0)
+    view = CloudView(t=0, positions=np.array([0, 15]), last_seen=np.zeros(2, np.int64), goals=np.array([15, 0]),
+                     reported=np.ones(2, bool), answer=np.ones(2, bool))
+    dl_packets(0, controller, view, {})

@@ -1,8 +1,11 @@
 """A process's attachment to the bus: publishers, one inbox, liveliness, bad-message counting.
 
-Zenoh callbacks run on a zenoh thread and compete for the GIL, so they only decode and push
-``(kind, msg, recv_ns, key)`` into one thread-safe inbox; the process's main loop does the
-work. Undecodable or wrong-version messages are counted in ``bad_messages`` and dropped.
+Two ways in. ``subscribe``: zenoh callbacks run on a zenoh thread and compete for the GIL, so
+they only decode and push ``(kind, msg, recv_ns, key)`` into one thread-safe inbox; the
+process's main loop does the work (the channel, the cloud, control messages).
+``subscribe_callback``: the handler runs right on the callback thread (the edge's step, the
+world's intent collection), sparing a thread hand-over per message on the critical path.
+Either way undecodable or wrong-version messages are counted in ``bad_messages`` and dropped.
 """
 from __future__ import annotations
 
