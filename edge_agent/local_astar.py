@@ -29,6 +29,18 @@ _PENALTY_VEC = np.array([0, OCCUPIED_PENALTY, OCCUPIED_PENALTY, OCCUPIED_PENALTY
 ESCAPE_P = 0.5
 
 
+_CROSS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _centre_cross(fov: int) -> tuple[np.ndarray, np.ndarray]:
+    """FOV (row, col) indices of the centre and its up, down, left, right neighbours."""
+    idx = _CROSS.get(fov)
+    if idx is None:
+        f = fov // 2
+        idx = _CROSS[fov] = (np.array([f, f - 1, f + 1, f, f]), np.array([f, f, f, f - 1, f + 1]))
+    return idx
+
+
 class LocalAStar:
     name = "local-astar"
     sample = False
@@ -40,7 +52,11 @@ class LocalAStar:
         self.agent_ids = np.asarray(agent_ids, dtype=np.int64)
         n = len(self.agent_ids)
         self._goals = np.full(n, -1, np.int64)
-        self._dist = np.empty((n, grid.size), np.int32)
+        # Distances as float32 with one extra "sink" cell at index H*W holding UNREACHABLE:
+        # neighbors outside the map or blocked point at the sink, so one gather gives each move's
+        # cost (float32 holds every grid distance and 2**30 exactly).
+        self._dist = np.full((n, grid.size + 1), UNREACHABLE, np.float32)
+        self._moves = np.where(grid.neighbors < 0, grid.size, grid.neighbors)
         self._seed = int(seed)
         self._last_pos = np.full(n, -1, np.int64)
         self._last_move = np.zeros(n, bool)
@@ -51,30 +67,29 @@ class LocalAStar:
         changed = goals != self._goals
         if changed.any():  # (most steps: no new goal, two array ops)
             for k in np.flatnonzero(changed):
-                self._dist[k] = self.cache.field(goals[k])
+                self._dist[k, :-1] = self.cache.field(goals[k])
             self._goals = goals.copy()
 
     def act(self, obs: Observation) -> np.ndarray:
         # Few, whole-array operations: an edge runs this for a handful of agents per step, so
         # the count of NumPy calls, not their size, is what it costs.
         self._refresh(obs.goals)
-        nbr = self.grid.neighbors[obs.positions]  # (n, 5)
+        moves = self._moves[obs.positions]  # (n, 5): target cell of each action, the sink if blocked
         rows = self._rows if len(self._rows) == obs.n else np.arange(obs.n)[:, None]
-        d = self._dist[rows, np.maximum(nbr, 0)].astype(np.float32)
-        d[nbr < 0] = np.float32(UNREACHABLE)
-        f = obs.fov.shape[-1] // 2
-        occupied = obs.fov[:, 1, [f, f - 1, f + 1, f, f], [f, f, f, f - 1, f + 1]] > 0  # centre, up, down, left, right
+        d = self._dist[rows, moves]
+        fi, fj = _centre_cross(obs.fov.shape[-1])
+        occupied = obs.fov[:, 1, fi, fj] > 0  # centre, up, down, left, right
         d += _STAY_VEC + _PENALTY_VEC * occupied  # waiting costs STAY_COST; the centre is never "occupied"
         # Deadlock escape from the robot's own history.
         same = (obs.positions == self._last_pos) & self._last_move
-        self._stuck = np.where(same, self._stuck + 1, 0)
+        self._stuck = (self._stuck + 1) * same
         stuck = self._stuck >= STUCK_STEPS
         escape = stuck
         if stuck.any():  # (the draw is keyed, so skipping it when nobody is stuck changes nothing)
             u = keyed_uniforms(self._seed, 5, obs.t, obs.agent_ids, 5)
             escape = stuck & (u[:, 0] < ESCAPE_P)
         if escape.any():
-            free = (nbr[escape] >= 0) & ~occupied[escape]
+            free = (moves[escape] < self.grid.size) & ~occupied[escape]
             free[:, 0] = False
             pick = np.where(free, u[escape], -1.0)
             pick[:, 0] = -1.0

@@ -28,6 +28,8 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 
+from services.mapf.controller import Observation
+
 VERSION = 2  # 2: observations travel as packed per-agent rows (one buffer, not 11 arrays)
 MAX_MESSAGE_BYTES = 16 * 2**20
 
@@ -94,9 +96,9 @@ def decode(data: bytes, expect: str | None = None) -> dict:
     kind = msg.get("k")
     if kind not in REQUIRED or (expect is not None and kind != expect):
         raise WireError(f"unexpected message kind {kind!r}")
-    missing = [f for f in REQUIRED[kind] if f not in msg]
-    if missing:
-        raise WireError(f"{kind} message lacks field {missing[0]!r}")
+    for name in REQUIRED[kind]:
+        if name not in msg:
+            raise WireError(f"{kind} message lacks field {name!r}")
     if kind == "obs":
         msg["obs"] = _unpack_obs(msg)
     return msg
@@ -143,13 +145,13 @@ def encode_obs_batch(t: int, t0: int, obs, parts) -> list[bytes]:
 
 
 def _unpack_obs(msg: dict):
-    from services.mapf.controller import Observation
-
     try:
-        fov_shape = [int(x) for x in msg["fov_shape"]]
-        if len(fov_shape) != 3 or min(fov_shape) < 1 or max(fov_shape) > 64:
-            raise ValueError
-        dt = obs_row_dtype(fov_shape)
+        dt = _OBS_DTYPES.get(tuple(msg["fov_shape"]))  # the common case: a layout seen before
+        if dt is None:
+            fov_shape = [int(x) for x in msg["fov_shape"]]
+            if len(fov_shape) != 3 or min(fov_shape) < 1 or max(fov_shape) > 64:
+                raise ValueError
+            dt = obs_row_dtype(fov_shape)
         raw, praw = msg["rows"], msg["peers"]
         if not isinstance(raw, bytes) or not isinstance(praw, bytes):
             raise ValueError
