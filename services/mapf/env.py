@@ -102,7 +102,7 @@ class LifelongEnv:
         self.grid = grid
         self.config = config.validate(grid)
         self.scen = scen
-        self.cache = cache or DistanceCache(grid)
+        self.cache = cache if cache is not None else DistanceCache(grid)
         self.n = int(config.agents)
         self._nbr = grid.neighbors
         self._obstacles = grid.obstacles

@@ -20,6 +20,7 @@ from services.mapf.controller import select_actions
 from services.mapf.rng import keyed_uniforms
 from services.mapf.env import EnvConfig, LifelongEnv, StepInfo
 from services.mapf.grid import Grid
+from services.mapf.heuristics import DistanceCache
 from services.mapf.maps import resolve_map
 from services.mapf.movingai import read_scen
 from services.runner.config import RunConfig
@@ -40,11 +41,16 @@ class StepRecord:
     timings: dict = field(default_factory=dict)
 
 
-def build_world(cfg: RunConfig) -> tuple[Grid, LifelongEnv]:
+def build_world(cfg: RunConfig, lean_cache: bool = False) -> tuple[Grid, LifelongEnv]:
+    """The map and the environment. ``lean_cache``: the world process keeps distance fields
+    for about two goals per agent (the env copies the current ones into its own tables; the
+    cache only spares a BFS when a goal comes back), so its memory stays flat over a long run
+    instead of filling the 128 MiB default that batch mode shares with the policy."""
     grid = resolve_map(cfg.map, cfg.maps_dir)
     scen = read_scen(cfg.scen, grid) if cfg.scen else None
+    cache = DistanceCache(grid, max_bytes=max(8 * 2**20, 2 * cfg.agents * 4 * grid.size)) if lean_cache else None
     env = LifelongEnv(grid, EnvConfig(agents=cfg.agents, steps=cfg.steps, seed=cfg.seed, fov=cfg.fov, eps=cfg.eps),
-                      scen)
+                      scen, cache)
     return grid, env
 
 

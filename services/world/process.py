@@ -36,7 +36,7 @@ class _LinkView:
 
 
 def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: float = 60.0) -> dict:
-    grid, env = build_world(cfg)
+    grid, env = build_world(cfg, lean_cache=True)
     keys = node.keys
     parts = edge_partition(cfg.agents, cfg.edge_processes)
     intents = _Intents(cfg.agents)
