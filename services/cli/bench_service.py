@@ -18,7 +18,9 @@ def bench_service(args) -> int:
     def sample(launch, t):
         if t % max(1, args.steps // 10) and t != args.steps - 1:
             return
-        for name, p in launch.procs.items():
+        procs = dict(launch.procs)
+        procs["launcher"] = psutil.Process()  # the router and the recorder
+        for name, p in procs.items():
             try:
                 rss.setdefault(name, []).append(psutil.Process(p.pid).memory_info().rss / 2**20)
             except psutil.NoSuchProcess:
