@@ -173,3 +173,37 @@ def test_bare_fanout_reference_measures_real_rounds():
     ref = bare_round(3, rounds=10, period_s=0.02, payload_bytes=1000)
     assert ref["timed_out_rounds"] == 0 and ref["rounds"] == 10
     assert 0 < ref["p50"] <= ref["p90"] <= ref["p99"] <= ref["max"] < 1000
+
+
+@pytest.mark.timeout(60)
+def test_a_raising_handler_is_counted_and_the_subscriber_lives_on():
+    from services.bus.node import Node
+    from services.bus.session import client, open_router
+
+    router, endpoint = open_router()
+    sub_session, pub_session = client(endpoint), client(endpoint)
+    try:
+        node = Node(sub_session, Keys("unit"), "world")
+        seen = []
+
+        def handler(kind, msg, recv_ns):
+            if msg["t"] == 1:
+                raise RuntimeError("controller bug")
+            seen.append(msg["t"])
+
+        node.subscribe_callback("cdc/unit/intent/*", handler)
+        time.sleep(0.5)
+        for t in (0, 1, 2):
+            pub_session.put("cdc/unit/intent/0", schemas.encode("intent", t=t, edge=0, ids=np.zeros(1, np.int64),
+                                                               actions=np.zeros(1, np.int64)))
+        pub_session.put("cdc/unit/intent/0", b"\x00garbage")
+        deadline = time.monotonic() + 10
+        while (len(seen) < 2 or node.bad_messages < 1) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert seen == [0, 2]
+        assert node.handler_errors == 1 and "controller bug" in node.last_error
+        assert node.bad_messages == 1
+    finally:
+        sub_session.close()
+        pub_session.close()
+        router.close()

@@ -349,7 +349,14 @@ def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: Launch) -> dict:
         summary["cloud"] = cl["controller"]
     summary["faults"] = world["faults"]
     summary["bad_messages"] = {"world": world["bad_messages"], "channel": ch.get("bad_messages", 0),
-                               "cloud": cl.get("bad_messages", 0)}
+                               "cloud": cl.get("bad_messages", 0),
+                               "edges": sum(int(st.get("bad_messages", 0)) for st in edge_stats)}
+    # A message that decoded but made a step handler raise (a controller bug, say): counted and
+    # shown with one of its errors, never silently swallowed.
+    errors = {"world": int(world.get("handler_errors", 0)),
+              "edges": sum(int(st.get("handler_errors", 0)) for st in edge_stats)}
+    last = world.get("last_error") or next((st["last_error"] for st in edge_stats if st.get("last_error")), None)
+    summary["handler_errors"] = {**errors, "example": last} if any(errors.values()) else errors
     summary["timing"] = timing_for(cfg).to_dict()
     summary["stopped"] = bool(world.get("stopped"))
     summary["run_id"] = launch.run_id

@@ -142,7 +142,8 @@ def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: flo
     summary["world"] = {"missing_intents": missing_intents, "late_intents": intents.late_total,
                         "intents_on_time": intents.on_time_total, "step_s": step_s,
                         "overhead_s": overhead_s, "miss_steps": miss_steps, "faults": faults,
-                        "bad_messages": node.bad_messages, "stopped": quit_requested,
+                        "bad_messages": node.bad_messages, "handler_errors": node.handler_errors,
+                        "last_error": node.last_error, "stopped": quit_requested,
                         "clock_slips": clock_slips}
     summary["series"] = metrics.series
     node.publish(keys.metrics, "metrics", t=env.t, source="world", final=True, summary=summary)
