@@ -43,11 +43,10 @@ def _echo(endpoint: str, index: int) -> int:
     return 0
 
 
-def bare_round(processes: int, rounds: int = 200, period_s: float = 0.05, payload_bytes: int = 4096,
-               nice: int = 5) -> dict:
+def bare_round(processes: int, rounds: int = 200, period_s: float = 0.05, payload_bytes: int = 4096) -> dict:
     """Round-trip percentiles (ms) of ``rounds`` fan-out/fan-in rounds over ``processes`` echoes."""
     from services.bus.session import BLOCK, client, open_router
-    from services.runner.service import _batch_scheduling
+    from services.runner.service import EDGE_NICE, edge_scheduling
 
     router, endpoint = open_router()
     session = client(endpoint)
@@ -69,9 +68,9 @@ def bare_round(processes: int, rounds: int = 200, period_s: float = 0.05, payloa
     procs = []
     try:
         for k in range(processes):
-            p = subprocess.Popen(["nice", "-n", str(nice), sys.executable, "-m", "services.bench.fanout", "--echo",
+            p = subprocess.Popen(["nice", "-n", str(EDGE_NICE), sys.executable, "-m", "services.bench.fanout", "--echo",
                                   endpoint, str(k)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            _batch_scheduling(p.pid)
+            edge_scheduling(p.pid)
             procs.append(p)
         deadline = time.monotonic() + 60
         while len(alive) < processes and time.monotonic() < deadline:

@@ -114,9 +114,13 @@ _PEER_DTYPE = np.dtype("<i8")
 
 
 def obs_row_dtype(fov_shape) -> np.dtype:
-    key = tuple(int(x) for x in fov_shape)
-    dt = _OBS_DTYPES.get(key)
+    """The per-agent row layout for a FOV of ``fov_shape`` (channels, F, F); cached per shape.
+    Raises ValueError or TypeError for a shape that is not three sizes in 1..64."""
+    dt = _OBS_DTYPES.get(tuple(fov_shape))
     if dt is None:
+        key = tuple(int(x) for x in fov_shape)
+        if len(key) != 3 or min(key) < 1 or max(key) > 64:
+            raise ValueError(f"fov_shape {list(key)}: expected three sizes in 1..64")
         dt = np.dtype([("id", "<i8"), ("pos", "<i8"), ("goal", "<i8"), ("fov", "<f4", key),
                        ("goal_vec", "<f4", (2,)), ("coords", "<f4", (2,)), ("mask", "?", (5,)),
                        ("npeers", "<i4")])
@@ -146,12 +150,7 @@ def encode_obs_batch(t: int, t0: int, obs, parts) -> list[bytes]:
 
 def _unpack_obs(msg: dict):
     try:
-        dt = _OBS_DTYPES.get(tuple(msg["fov_shape"]))  # the common case: a layout seen before
-        if dt is None:
-            fov_shape = [int(x) for x in msg["fov_shape"]]
-            if len(fov_shape) != 3 or min(fov_shape) < 1 or max(fov_shape) > 64:
-                raise ValueError
-            dt = obs_row_dtype(fov_shape)
+        dt = obs_row_dtype(msg["fov_shape"])
         raw, praw = msg["rows"], msg["peers"]
         if not isinstance(raw, bytes) or not isinstance(praw, bytes):
             raise ValueError

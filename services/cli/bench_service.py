@@ -49,10 +49,13 @@ def bench_service(args) -> int:
         # The reference, after the run (never beside it): a bare fan-out/fan-in round over as many
         # processes, one message of the run's observation size each.
         from services.bench.fanout import bare_round
-        from services.bus.schemas import obs_row_dtype
+        from services.bus.keys import edge_partition
+        from services.bus.schemas import encode_obs_batch
+        from services.runner.batch import build_world
 
-        per_edge = -(-cfg.agents // cfg.edge_processes)
-        payload = per_edge * (obs_row_dtype((3, cfg.fov, cfg.fov)).itemsize + 3 * 16) + 64
+        _, env = build_world(cfg)
+        first = edge_partition(cfg.agents, cfg.edge_processes)[:1]
+        payload = len(encode_obs_batch(0, 0, env.observe(), first)[0])  # edge 0's step-0 message
         ref = bare_round(cfg.edge_processes, rounds=args.ref_rounds, payload_bytes=payload)
         row["bare_round_ms"] = ref
         if ref.get("p50"):

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 
+from services.bus import schemas
 from services.mapf.kernel import EVENT_NAMES, WAIT_NAMES
 from services.recorder.mcap_writer import Recorder
 
@@ -74,8 +75,6 @@ class BusRecorder:
         self._thread.start()
 
     def _loop(self) -> None:
-        from services.bus import schemas
-
         try:  # this thread only: the recorder yields the CPU to the step's critical path
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), RECORDER_NICE)
         except (OSError, AttributeError):
@@ -91,14 +90,14 @@ class BusRecorder:
                 if sample is None:
                     break
                 n += 1
-                self._write(sample, schemas)
+                self._write(sample)
             if n:
                 self.rec.flush()
             elif self._stop:
                 return
             time.sleep(RECORDER_DRAIN_S)
 
-    def _write(self, sample, schemas) -> None:
+    def _write(self, sample) -> None:
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
         ts = sample.timestamp

@@ -36,8 +36,8 @@ READY_TIMEOUT_S = 60.0
 EDGE_NICE = 5
 
 
-def _batch_scheduling(pid: int) -> None:
-    """SCHED_BATCH: the kernel does not let a waking edge preempt the running router or world
+def edge_scheduling(pid: int) -> None:
+    """Edge processes start under ``nice -n EDGE_NICE``; on top, SCHED_BATCH: the kernel does not let a waking edge preempt the running router or world
     (no wake-up preemption), it runs them as soon as a core is free. With dozens of edges waking
     on one step's observations, preemption would starve the router still sending that fan-out."""
     try:
@@ -116,7 +116,7 @@ class Launch:
         # wake on one step's observations they must not preempt the world still publishing them.
         self._spawn("edge", f"edge/{k}", [], ["nice", "-n", str(EDGE_NICE), sys.executable, "-m", "edge_agent", *argv],
                     env=env)
-        _batch_scheduling(self.procs[f"edge/{k}"].pid)
+        edge_scheduling(self.procs[f"edge/{k}"].pid)
 
     def start_cloud(self) -> None:
         self._spawn("cloud", "cloud", [])
