@@ -29,15 +29,17 @@ _PENALTY_VEC = np.array([0, OCCUPIED_PENALTY, OCCUPIED_PENALTY, OCCUPIED_PENALTY
 ESCAPE_P = 0.5
 
 
-_CROSS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+_CROSS: dict[int, np.ndarray] = {}
 
 
-def _centre_cross(fov: int) -> tuple[np.ndarray, np.ndarray]:
-    """FOV (row, col) indices of the centre and its up, down, left, right neighbours."""
+def _centre_cross(fov: int) -> np.ndarray:
+    """Flat indices, in one agent's (channels, F, F) FOV, of the agents channel at the centre
+    and its up, down, left, right neighbours (the action order)."""
     idx = _CROSS.get(fov)
     if idx is None:
         f = fov // 2
-        idx = _CROSS[fov] = (np.array([f, f - 1, f + 1, f, f]), np.array([f, f, f, f - 1, f + 1]))
+        rows, cols = np.array([f, f - 1, f + 1, f, f]), np.array([f, f, f, f - 1, f + 1])
+        idx = _CROSS[fov] = fov * fov + rows * fov + cols  # channel 1: other agents
     return idx
 
 
@@ -61,44 +63,48 @@ class LocalAStar:
         self._last_pos = np.full(n, -1, np.int64)
         self._last_move = np.zeros(n, bool)
         self._stuck = np.zeros(n, np.int64)
-        self._rows = np.arange(n)[:, None]
+        self._offs = np.arange(n)[:, None] * (grid.size + 1)  # row starts in the flattened _dist
+        self._goals_key = self._goals.tobytes()
 
     def _refresh(self, goals: np.ndarray) -> None:
-        changed = goals != self._goals
-        if changed.any():  # (most steps: no new goal, two array ops)
-            for k in np.flatnonzero(changed):
+        key = goals.tobytes()  # (most steps: no new goal, one compare of a few bytes)
+        if key != self._goals_key:
+            for k in np.flatnonzero(goals != self._goals):
                 self._dist[k, :-1] = self.cache.field(goals[k])
             self._goals = goals.copy()
+            self._goals_key = key
 
     def act(self, obs: Observation) -> np.ndarray:
         # Few, whole-array operations: an edge runs this for a handful of agents per step, so
-        # the count of NumPy calls, not their size, is what it costs.
+        # the count of NumPy calls, not their size, is what it costs (each gather below is one
+        # flat ``take``, cheaper than a multi-index).
+        n = obs.n
         self._refresh(obs.goals)
         moves = self._moves[obs.positions]  # (n, 5): target cell of each action, the sink if blocked
-        rows = self._rows if len(self._rows) == obs.n else np.arange(obs.n)[:, None]
-        d = self._dist[rows, moves]
-        fi, fj = _centre_cross(obs.fov.shape[-1])
-        occupied = obs.fov[:, 1, fi, fj] > 0  # centre, up, down, left, right
+        offs = self._offs if len(self._offs) == n else np.arange(n)[:, None] * self._dist.shape[1]
+        d = self._dist.take(moves + offs)  # each move's distance to go (UNREACHABLE if blocked)
+        f = obs.fov.shape
+        occupied = obs.fov.reshape(n, f[1] * f[2] * f[3]).take(_centre_cross(f[-1]), axis=1) > 0
         d += _STAY_VEC + _PENALTY_VEC * occupied  # waiting costs STAY_COST; the centre is never "occupied"
         # Deadlock escape from the robot's own history.
         same = (obs.positions == self._last_pos) & self._last_move
-        self._stuck = (self._stuck + 1) * same
-        stuck = self._stuck >= STUCK_STEPS
-        escape = stuck
-        if stuck.any():  # (the draw is keyed, so skipping it when nobody is stuck changes nothing)
+        self._stuck += 1
+        self._stuck *= same
+        if self._stuck.max(initial=0) >= STUCK_STEPS:  # (the draw is keyed: skipping it when nobody is stuck changes nothing)
+            stuck = self._stuck >= STUCK_STEPS
             u = keyed_uniforms(self._seed, 5, obs.t, obs.agent_ids, 5)
             escape = stuck & (u[:, 0] < ESCAPE_P)
-        if escape.any():
-            free = (moves[escape] < self.grid.size) & ~occupied[escape]
-            free[:, 0] = False
-            pick = np.where(free, u[escape], -1.0)
-            pick[:, 0] = -1.0
-            choice = np.argmax(pick, axis=1)
-            has = free.any(axis=1)
-            rows_e = np.flatnonzero(escape)[has]
-            d[rows_e, choice[has]] = -1e6  # chosen sidestep wins the argmax of -d
-        logits = -d
-        best = np.argmax(np.where(obs.mask, logits, -np.inf), axis=1)
+            if escape.any():
+                free = (moves[escape] < self.grid.size) & ~occupied[escape]
+                free[:, 0] = False
+                pick = np.where(free, u[escape], -1.0)
+                pick[:, 0] = -1.0
+                choice = np.argmax(pick, axis=1)
+                has = free.any(axis=1)
+                rows_e = np.flatnonzero(escape)[has]
+                d[rows_e, choice[has]] = -1e6  # chosen sidestep wins the argmax of -d
+        logits = np.negative(d, out=d)
+        # The greedy choice (first best legal move) feeds the robot's own history.
+        self._last_move = np.where(obs.mask, logits, -np.inf).argmax(axis=1) != 0
         self._last_pos = obs.positions.copy()
-        self._last_move = best != 0
         return logits

@@ -104,3 +104,56 @@ def test_edge_agent_never_imports_torch():
     code = "import edge_agent.local_astar, sys; assert 'torch' not in sys.modules, 'torch imported'"
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert p.returncode == 0, p.stderr
+
+
+def test_logits_match_a_plain_per_agent_reading():
+    """The vectorized gathers (flat ``take`` through a sink cell) give, for every robot not
+    sidestepping, exactly -(distance to go after each move + STAY_COST for waiting +
+    OCCUPIED_PENALTY for a move into a cell where the FOV shows an agent)."""
+    from edge_agent.local_astar import OCCUPIED_PENALTY, STAY_COST
+    from services.mapf.heuristics import UNREACHABLE
+
+    grid = random_map(20, 20, 0.25, 6)
+    n = 60
+    env = LifelongEnv(grid, EnvConfig(agents=n, seed=2))
+    pol = LocalAStar()
+    pol.reset(grid, np.arange(n), env.cache, 1)
+    f = env.observe().fov.shape[-1] // 2
+    cross = [(f, f), (f - 1, f), (f + 1, f), (f, f - 1), (f, f + 1)]  # stay, up, down, left, right
+    checked = 0
+    for _ in range(40):
+        obs = env.observe()
+        logits = pol.act(obs)
+        for k in range(n):
+            if (logits[k] > 1e5).any():  # this robot sidesteps (keyed escape): another test
+                continue
+            field = env.cache.field(int(obs.goals[k]))
+            for a in range(5):
+                cell = int(grid.neighbors[obs.positions[k], a])
+                want = float(UNREACHABLE if cell < 0 else field[cell])
+                want += STAY_COST if a == 0 else OCCUPIED_PENALTY * (obs.fov[k, 1][cross[a]] > 0)
+                assert logits[k, a] == np.float32(-want), (k, a)
+            checked += 1
+        env.step(select_actions(logits, obs.mask))
+    assert checked > 30 * n
+
+
+def test_same_logits_from_wire_observations():
+    """Observations decoded from the bus are strided views into the message; the controller
+    reads them exactly as it reads the world's own arrays."""
+    from services.bus import schemas
+
+    grid = maze_map(21, 21, 1, 3)
+    n = 24
+    env = LifelongEnv(grid, EnvConfig(agents=n, seed=5))
+    direct, wire = LocalAStar(), LocalAStar()
+    direct.reset(grid, np.arange(n), env.cache, 3)
+    wire.reset(grid, np.arange(n), env.cache, 3)
+    for t in range(50):
+        obs = env.observe()
+        (data,) = schemas.encode_obs_batch(t, 0, obs, [range(n)])
+        got = schemas.decode(data)["obs"]
+        assert not got.fov.flags.c_contiguous  # a view into the packed rows
+        logits = direct.act(obs)
+        assert np.array_equal(wire.act(got), logits)
+        env.step(select_actions(logits, obs.mask))

@@ -1,6 +1,7 @@
 """``cdc bench service``: the service-mode soak (deadlines met, losses, overhead, memory)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import psutil
@@ -45,6 +46,13 @@ def bench_service(args) -> int:
         "rss_growth_max": round(growth, 4), "rss_growth_worst_process": worst,
         "rss_mb": {k: [round(v[1], 1), round(v[-1], 1)] for k, v in rss.items() if not k.startswith("edge/")}, "tnct": s["tnct"], "packets": s["packets"],
     }
+    if args.floor_steps > 0 and cfg.controller != "stay":
+        # The emulator's own floor, same machine and run: the same soak with controllers that do
+        # no work (``stay``); the main soak's overhead minus this is what its controller costs.
+        floor_cfg = dataclasses.replace(cfg, controller="stay", steps=args.floor_steps).validate()
+        f = run_service(floor_cfg)
+        row["floor_stay"] = {"steps": f["steps"], "overhead_ms": f["latency"]["overhead"],
+                             "steps_meeting_deadlines": round(1 - f["deadline_misses"] / max(f["steps"], 1), 5)}
     if args.ref_rounds > 0:
         # The reference, after the run (never beside it): a bare fan-out/fan-in round over as many
         # processes, one message of the run's observation size each.
@@ -80,5 +88,8 @@ def add_bench_service(bsub) -> None:
     p.add_argument("--controller", default="local-astar")
     p.add_argument("--ref-rounds", type=int, default=200,
                    help="rounds of the bare zenoh fan-out/fan-in reference run after the soak (0: skip)")
+    p.add_argument("--floor-steps", type=int, default=200,
+                   help="steps of the same soak with the no-work 'stay' controller, run after it: the "
+                        "emulator's own floor (0: skip)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=bench_service)

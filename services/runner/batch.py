@@ -16,8 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from services.mapf.controller import select_actions
-from services.mapf.rng import keyed_uniforms
+from edge_agent import core as edge_core
 from services.mapf.env import EnvConfig, LifelongEnv, StepInfo
 from services.mapf.grid import Grid
 from services.mapf.heuristics import DistanceCache
@@ -52,12 +51,6 @@ def build_world(cfg: RunConfig, lean_cache: bool = False) -> tuple[Grid, Lifelon
     env = LifelongEnv(grid, EnvConfig(agents=cfg.agents, steps=cfg.steps, seed=cfg.seed, fov=cfg.fov, eps=cfg.eps),
                       scen, cache)
     return grid, env
-
-
-def selection_uniforms(seed: int, obs) -> np.ndarray:
-    """Per-agent uniforms for sampling actions, keyed by (seed, step, agent): the same whichever
-    process hosts the agent."""
-    return keyed_uniforms(seed, 4, obs.t, obs.agent_ids, 1)[:, 0]
 
 
 class BatchRun:
@@ -96,7 +89,7 @@ class BatchRun:
         if self.link is not None:
             link_step = self.link.step(obs, logits)
             logits = link_step.final_logits
-        actions = select_actions(logits, obs.mask, self.edge.sample, selection_uniforms(self.cfg.seed, obs))
+        actions = edge_core.select(self.cfg.seed, obs, logits, self.edge.sample)  # the edge process's rule
         info = env.step(actions)
         rec = StepRecord(info.t, info, env.pos.copy(), env.goals.copy(), env.episode.completed, link_step,
                          {"step": time.perf_counter() - t0})

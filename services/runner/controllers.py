@@ -32,6 +32,8 @@ def _load(ref: str):
 _ALL = [
     ControllerSpec("local-astar", "edge_agent.local_astar:LocalAStar", None,
                    "follow a shortest path (BFS/A*); no communication"),
+    ControllerSpec("stay", "edge_agent.stay:Stay", None,
+                   "every robot stays, no computation: measures the emulator's own floor"),
     ControllerSpec("reserve-astar", "edge_agent.local_astar:LocalAStar", "cloud_server.reservation:ReservationPlanner",
                    "cloud: shortest paths with a one-step reservation table for connected agents"),
     ControllerSpec("odrm-astar", "edge_agent.local_astar:LocalAStar", "cloud_server.odrm_astar:OdrmAStar",
