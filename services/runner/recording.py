@@ -71,7 +71,6 @@ class BusRecorder:
 
         self._sub = node.session.declare_subscriber(keys.everything, zenoh.handlers.FifoChannel(RECORDER_FIFO))
         self._thread = threading.Thread(target=self._loop, name="bus-recorder", daemon=True)
-        self._kick = threading.Event()
         self._stop = False
         self._thread.start()
 
@@ -96,13 +95,7 @@ class BusRecorder:
                 self.rec.flush()
             elif self._stop:
                 return
-            self._kick.wait(RECORDER_DRAIN_S)
-            self._kick.clear()
-
-    def step_done(self) -> None:
-        """Drain now: a step just ended, so the writer's burst falls in the gap before the next
-        step instead of competing with its fan-out for the CPU."""
-        self._kick.set()
+            time.sleep(RECORDER_DRAIN_S)
 
     def _write(self, sample) -> None:
         key = str(sample.key_expr)
@@ -143,7 +136,6 @@ class BusRecorder:
 
     def close(self) -> None:
         self._stop = True  # the writer drains what is queued, then returns
-        self._kick.set()
         self._thread.join(timeout=30)
         try:
             self._sub.undeclare()
@@ -153,7 +145,7 @@ class BusRecorder:
 
 
 RECORDER_FIFO = 1 << 17  # samples; at ~130 per step that is minutes of slack before zenoh would block
-RECORDER_DRAIN_S = 0.1  # drain at the latest this often (normally right after each step: step_done)
+RECORDER_DRAIN_S = 0.05
 RECORDER_NICE = 10
 
 

@@ -299,7 +299,6 @@ def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
             elif src == "channel":
                 link[int(msg["t"])] = msg.get("counts", {})
             elif src == "world":
-                recorder.step_done()
                 pending.append((time.monotonic(), msg))
                 last = int(msg["t"])
                 if bar:
