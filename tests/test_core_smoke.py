@@ -58,3 +58,12 @@ def test_cli_bad_input_is_one_line():
         lines = p.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("cdc: error:") and field in lines[0], p.stderr
         assert "Traceback" not in p.stderr
+
+
+def test_bench_service_bad_reference_sizes_are_one_line():
+    for flag in ("--floor-steps", "--ref-rounds"):
+        p = subprocess.run([sys.executable, "-m", "services.cli", "bench", "service", flag, "-1"],
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2, flag
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("cdc: error:") and flag in lines[0], p.stderr

@@ -1,4 +1,9 @@
-"""``cdc bench service``: the service-mode soak (deadlines met, losses, overhead, memory)."""
+"""``cdc bench service``: the service-mode soak (deadlines met, losses, overhead, memory).
+
+After the soak, two same-machine references: the emulator's floor (the same soak with the
+no-work ``stay`` controller, ``--floor-steps``) and a bare zenoh fan-out/fan-in round over as
+many processes (``--ref-rounds``). Soak minus floor is what the controller costs; floor minus
+bare round is what the emulator adds to the bus."""
 from __future__ import annotations
 
 import dataclasses
@@ -8,8 +13,12 @@ import psutil
 
 
 def bench_service(args) -> int:
-    from services.runner.config import RunConfig
+    from services.runner.config import ConfigError, RunConfig
     from services.runner.service import run_service
+
+    for flag, value in (("--floor-steps", args.floor_steps), ("--ref-rounds", args.ref_rounds)):
+        if value < 0:
+            raise ConfigError(f"{flag}: must be a non-negative integer, got {value}")
 
     cfg = RunConfig(mode="service", map=args.map, agents=args.agents, steps=args.steps, seed=args.seed,
                     controller=args.controller, edge_processes=args.edge_processes, tpkt=args.tpkt,
