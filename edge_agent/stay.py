@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.mapf.controller import Observation
+from services.mapf.controller import Observation, one_hot_logits
 from services.mapf.grid import Grid
 from services.mapf.heuristics import DistanceCache
 
@@ -29,7 +29,6 @@ class Stay:
 
 
 def _stay_logits(n: int) -> np.ndarray:
-    logits = np.zeros((n, 5), np.float32)
-    logits[:, 0] = 1.0  # stay is always legal
+    logits = one_hot_logits(np.zeros(n, np.int64))  # stay is always legal
     logits.flags.writeable = False
     return logits

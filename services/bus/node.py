@@ -59,17 +59,22 @@ class Node:
         return len(data)
 
     # ------------------------------------------------------------ receiving
+    def _decode(self, sample) -> dict | None:
+        """The sample's message, or None for a bad one (counted in ``bad_messages``)."""
+        try:
+            msg = schemas.decode(sample.payload.to_bytes())
+        except schemas.WireError:
+            self.bad_messages += 1
+            return None
+        self.received += 1
+        return msg
+
     def subscribe(self, key: str) -> None:
         def on_sample(sample, _inbox=self.inbox):
             now = time.time_ns()
-            data = sample.payload.to_bytes()
-            try:
-                msg = schemas.decode(data)
-            except schemas.WireError:
-                self.bad_messages += 1
-                return
-            self.received += 1
-            _inbox.put((msg["k"], msg, now, str(sample.key_expr)))
+            msg = self._decode(sample)
+            if msg is not None:
+                _inbox.put((msg["k"], msg, now, str(sample.key_expr)))
 
         self._subs.append(self.session.declare_subscriber(key, on_sample))
 
@@ -82,12 +87,9 @@ class Node:
         ``handler_errors`` (the last one kept in ``last_error``) and the message is dropped."""
         def on_sample(sample):
             now = time.time_ns()
-            try:
-                msg = schemas.decode(sample.payload.to_bytes())
-            except schemas.WireError:
-                self.bad_messages += 1
+            msg = self._decode(sample)
+            if msg is None:
                 return
-            self.received += 1
             try:
                 handler(msg["k"], msg, now)
             except Exception as e:  # never let one message kill the subscriber

@@ -46,7 +46,7 @@ def bench_service(args) -> int:
     row = {
         "map": s["map"], "agents": s["agents"], "edge_processes": cfg.edge_processes, "steps": s["steps"],
         "tpkt_s": cfg.tpkt, "controller": cfg.controller,
-        "steps_meeting_deadlines": round(1 - s["deadline_misses"] / max(s["steps"], 1), 5),
+        "steps_meeting_deadlines": _on_time(s),
         "deadline_misses": s["deadline_misses"], "missing_intents": s["deadline_breakdown"]["missing_intents"],
         "clock_slips": s["deadline_breakdown"].get("clock_slips", 0), "messages": s["messages"],
         "messages_lost_unmodelled": int(lost_other),
@@ -61,7 +61,7 @@ def bench_service(args) -> int:
         floor_cfg = dataclasses.replace(cfg, controller="stay", steps=args.floor_steps).validate()
         f = run_service(floor_cfg)
         row["floor_stay"] = {"steps": f["steps"], "overhead_ms": f["latency"]["overhead"],
-                             "steps_meeting_deadlines": round(1 - f["deadline_misses"] / max(f["steps"], 1), 5)}
+                             "steps_meeting_deadlines": _on_time(f)}
     if args.ref_rounds > 0:
         # The reference, after the run (never beside it): a bare fan-out/fan-in round over as many
         # processes, one message of the run's observation size each.
@@ -83,6 +83,11 @@ def bench_service(args) -> int:
         for k, v in row.items():
             print(f"{k:<26} {v}")
     return 0
+
+
+def _on_time(summary: dict) -> float:
+    """Fraction of a run's steps in which every deadline was met."""
+    return round(1 - summary["deadline_misses"] / max(summary["steps"], 1), 5)
 
 
 def add_bench_service(bsub) -> None:

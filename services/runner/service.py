@@ -37,9 +37,10 @@ EDGE_NICE = 5
 
 
 def edge_scheduling(pid: int) -> None:
-    """Edge processes start under ``nice -n EDGE_NICE``; on top, SCHED_BATCH: the kernel does not let a waking edge preempt the running router or world
-    (no wake-up preemption), it runs them as soon as a core is free. With dozens of edges waking
-    on one step's observations, preemption would starve the router still sending that fan-out."""
+    """Edge processes start under ``nice -n EDGE_NICE``; on top, SCHED_BATCH: the kernel does not
+    let a waking edge preempt the running router or world (no wake-up preemption), it runs them
+    as soon as a core is free. With dozens of edges waking on one step's observations,
+    preemption would starve the router still sending that fan-out."""
     try:
         os.sched_setscheduler(pid, os.SCHED_BATCH, os.sched_param(0))
     except (OSError, AttributeError):
