@@ -1,57 +1,10 @@
 """``cdc serve``: the control plane (REST API, queue, dashboard) on 127.0.0.1 by default."""
 from __future__ import annotations
 
-import argparse
-import sys
-
-from services.control_plane.settings import DEFAULT_PORT
+from services.control_plane.serve import add_serve_args, cmd_serve
 
 
 def register(sub) -> None:
     p = sub.add_parser("serve", help="start the control plane (REST API, experiment queue, dashboard)")
     add_serve_args(p)
     p.set_defaults(func=cmd_serve)
-
-
-def add_serve_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address to bind (default loopback; anything else requires an API token)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT)
-    p.add_argument("--data-dir", default="runs", help="where runs and the SQLite store live (default ./runs/)")
-    p.add_argument("--maps-dir", default=None, help="directory searched for MovingAI map names")
-    p.add_argument("--db-url", default=None, metavar="URL",
-                   help="SQLAlchemy database URL, e.g. postgresql+psycopg://user@host/cdc (default $CDC_DB_URL, "
-                        "else a SQLite file in the data dir; prefer the variable for a URL with a password)")
-    p.add_argument("--token", default=None,
-                   help="API token for mutating endpoints (prefer $CDC_API_TOKEN: argv is visible to others)")
-    p.add_argument("--max-parallel", type=int, default=1, metavar="K",
-                   help="experiments run at once (default 1; 0 = accept and queue, run nothing)")
-    p.add_argument("--log-level", default="warning", choices=["critical", "error", "warning", "info", "debug"])
-
-
-def cmd_serve(args: argparse.Namespace) -> int:
-    import logging
-    import os
-
-    import uvicorn
-
-    from services.control_plane.app import create_app
-    from services.control_plane.settings import Settings
-
-    settings = Settings(host=args.host, port=args.port, data_dir=args.data_dir, maps_dir=args.maps_dir,
-                        database_url=args.db_url or os.environ.get("CDC_DB_URL") or None, token=args.token,
-                        max_parallel=args.max_parallel).check()
-    logging.basicConfig(level=getattr(logging, args.log_level.upper()), format="%(asctime)s %(name)s %(message)s")
-    try:
-        app = create_app(settings)
-        app.state.cp.acquire_data_dir()
-    except RuntimeError as e:
-        raise ValueError(str(e)) from None
-    print(f"cdc control plane: http://{settings.host}:{settings.port}/  (data {settings.data_dir}, "
-          f"store {settings.db_url.split('://')[0]}, K={settings.max_parallel}"
-          f"{', token required for changes' if settings.token else ''})", file=sys.stderr, flush=True)
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level, access_log=False,
-                            loop="uvloop", http="httptools", timeout_graceful_shutdown=3, lifespan="on")
-    server = uvicorn.Server(config)
-    server.run()
-    return 0 if server.started else 1

@@ -61,29 +61,10 @@ def cmd_world(args) -> int:
     return 0
 
 
-def edge_argv(cfg, config_path: str, endpoint: str, run_id: str, edge_index: int, agents: str,
-              bus_config: str | None = None) -> list[str]:
-    """Arguments for ``python -m edge_agent`` resolved from a run config (the top floor knows the
-    controller registry; the edge gets only the class to run and how the cloud answers)."""
-    from services.runner.controllers import CONTROLLERS
-    from services.runner.service import timing_for
-
-    spec = CONTROLLERS[cfg.controller]
-    cloud = spec.make_cloud(tau_ms=cfg.tau_ms) if spec.cloud else None
-    timing = timing_for(cfg)
-    argv = ["--endpoint", endpoint, "--run-id", run_id, "--config", config_path, "--edge-index", str(edge_index),
-            "--agents", agents, "--local", spec.edge, "--cloud-mode", cloud.mode if cloud else "none",
-            "--tpkt", str(timing.tpkt), "--air-s", str(timing.air_s)]
-    if timing.lockstep:
-        argv.append("--lockstep")
-    if bus_config:
-        argv += ["--bus-config", bus_config]
-    return argv
-
-
 def cmd_edge(args) -> int:
     from edge_agent.__main__ import main as edge_main
     from services.runner.config import RunConfig
+    from services.runner.service import edge_argv
 
     cfg = RunConfig.from_dict(json.loads(Path(args.config).read_text())).validate()
     return edge_main(edge_argv(cfg, args.config, args.endpoint, args.run_id, args.edge_index, args.agents,

@@ -2,7 +2,7 @@
 import argparse
 import sys
 
-from services.cli.serve import add_serve_args, cmd_serve
+from services.control_plane.serve import add_serve_args, cmd_serve
 
 
 def main(argv=None) -> int:

@@ -58,6 +58,23 @@ def timing_for(cfg: RunConfig) -> StepTiming:
     return StepTiming(tpkt=cfg.tpkt, lockstep=cfg.lockstep, air_s=air)
 
 
+def edge_argv(cfg, config_path: str, endpoint: str, run_id: str, edge_index: int, agents: str,
+              bus_config: str | None = None) -> list[str]:
+    """Arguments for ``python -m edge_agent`` resolved from a run config (the top floor knows the
+    controller registry; the edge gets only the class to run and how the cloud answers)."""
+    spec = CONTROLLERS[cfg.controller]
+    cloud = spec.make_cloud(tau_ms=cfg.tau_ms) if spec.cloud else None
+    timing = timing_for(cfg)
+    argv = ["--endpoint", endpoint, "--run-id", run_id, "--config", config_path, "--edge-index", str(edge_index),
+            "--agents", agents, "--local", spec.edge, "--cloud-mode", cloud.mode if cloud else "none",
+            "--tpkt", str(timing.tpkt), "--air-s", str(timing.air_s)]
+    if timing.lockstep:
+        argv.append("--lockstep")
+    if bus_config:
+        argv += ["--bus-config", bus_config]
+    return argv
+
+
 class Launch:
     """One running service-mode experiment (processes, router, recorder)."""
 
@@ -105,8 +122,6 @@ class Launch:
         log.close()
 
     def start_edge(self, k: int) -> None:
-        from services.cli.service import edge_argv
-
         r = edge_partition(self.cfg.agents, self.cfg.edge_processes)[k]
         argv = edge_argv(self.cfg, str(self.run_dir / "config.json"), self.child_endpoint or self.endpoint,
                          self.run_id, k, f"{r.start}-{r.stop - 1}", self.bus_config)
