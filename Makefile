@@ -23,6 +23,7 @@ run: setup
 	.venv/bin/cdc run --mode service --controller pibt --rch 0.5 --edge-processes 4
 
 test: setup
+	.venv/bin/lint-imports --no-logo  # the floors of DESIGN.md (pyproject.toml [tool.importlinter])
 	$(PY) -m pytest
 
 bench: setup

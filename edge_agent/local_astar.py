@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.mapf.grid import Grid
-from services.mapf.heuristics import UNREACHABLE, DistanceCache
+from services.mapf.fields import UNREACHABLE, FieldCache
 from services.mapf.controller import Observation
 from services.mapf.rng import keyed_uniforms
 
@@ -48,7 +48,7 @@ class LocalAStar:
     sample = False
     hidden = None
 
-    def reset(self, grid: Grid, agent_ids: np.ndarray, cache: DistanceCache, seed: int) -> None:
+    def reset(self, grid: Grid, agent_ids: np.ndarray, cache: FieldCache, seed: int) -> None:
         self.grid = grid
         self.cache = cache
         self.agent_ids = np.asarray(agent_ids, dtype=np.int64)

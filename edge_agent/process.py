@@ -22,7 +22,7 @@ import numpy as np
 from services.bus.node import Node
 from services.bus.timing import StepTiming
 from services.mapf.grid import Grid
-from services.mapf.heuristics import DistanceCache
+from services.mapf.fields import FieldCache
 
 from . import core
 
@@ -192,7 +192,7 @@ def run_edge(node: Node, edge_index: int, agent_ids: range, controller, grid: Gr
     # The controller keeps its agents' current fields; the cache only spares repeated BFS, so a
     # small budget keeps the on-board footprint flat over a long run.
     controller.reset(grid, np.arange(agent_ids.start, agent_ids.stop),
-                     DistanceCache(grid, max_bytes=2 * 2**20, compiled=False), seed)
+                     FieldCache(grid, max_bytes=2 * 2**20), seed)
     loop = EdgeLoop(node, edge_index, agent_ids, controller, grid, seed, timing, has_cloud, cloud_mode)
     keys = node.keys
     node.declare(keys.intent(edge_index), *((keys.ulb(edge_index),) if has_cloud else ()))

@@ -11,7 +11,7 @@ import numpy as np
 
 from services.mapf.controller import Observation, one_hot_logits
 from services.mapf.grid import Grid
-from services.mapf.heuristics import DistanceCache
+from services.mapf.fields import FieldCache
 
 
 class Stay:
@@ -19,7 +19,7 @@ class Stay:
     sample = False
     hidden = None
 
-    def reset(self, grid: Grid, agent_ids: np.ndarray, cache: DistanceCache, seed: int) -> None:
+    def reset(self, grid: Grid, agent_ids: np.ndarray, cache: FieldCache, seed: int) -> None:
         self._logits = _stay_logits(len(agent_ids))
 
     def act(self, obs: Observation) -> np.ndarray:

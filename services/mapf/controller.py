@@ -22,7 +22,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from .grid import Grid
-from .heuristics import DistanceCache
+from .fields import FieldCache
 
 NEG_INF = np.float32(-np.inf)
 
@@ -88,7 +88,7 @@ class EdgeController(Protocol):
     name: str
     sample: bool  # True: actions are sampled from softmax(logits); False: argmax
 
-    def reset(self, grid: Grid, agent_ids: np.ndarray, cache: DistanceCache, seed: int) -> None: ...
+    def reset(self, grid: Grid, agent_ids: np.ndarray, cache: FieldCache, seed: int) -> None: ...
 
     def act(self, obs: Observation) -> np.ndarray: ...
 
@@ -98,7 +98,7 @@ class CloudController(Protocol):
     name: str
     mode: str  # "override" | "residual"
 
-    def reset(self, grid: Grid, num_agents: int, cache: DistanceCache, seed: int) -> None: ...
+    def reset(self, grid: Grid, num_agents: int, cache: FieldCache, seed: int) -> None: ...
 
     def plan(self, view: CloudView) -> np.ndarray:
         """(N, 5) logits; only rows with ``view.answer`` are used."""

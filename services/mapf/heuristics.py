@@ -1,20 +1,18 @@
-"""Shortest-path distance fields on the 4-connected grid, cached per goal cell.
+"""Shortest-path distance fields with the compiled BFS (numba): the cache the world, the cloud
+and batch mode use.
 
-A field ``d[c]`` is the number of moves from cell ``c`` to the goal (``UNREACHABLE`` for
-obstacles and other components). Fields are computed by a BFS from the goal (compiled; or bit-parallel Python on the edge)
-(the graph is undirected, so one BFS serves every start: an exact A* heuristic and the
-path itself at once) and kept in a bounded LRU cache, so lifelong reassignment costs one
-BFS per new goal, not a recomputation of the world.
+The fields, the NumPy BFS variants and the cache itself are in :mod:`services.mapf.fields`
+(NumPy only, what the edge runtime imports); this module adds the compiled BFS and
+:class:`DistanceCache`, a :class:`~services.mapf.fields.FieldCache` that uses it by default.
 """
 from __future__ import annotations
 
-from collections import OrderedDict
-
 import numpy as np
 
+from .fields import UNREACHABLE, BitBFS, FieldCache, bfs_field_numpy
 from .grid import Grid
 
-UNREACHABLE = np.int32(2**30)
+__all__ = ["UNREACHABLE", "BitBFS", "DistanceCache", "FieldCache", "bfs_field", "bfs_field_numpy"]
 
 
 def bfs_field(neighbors: np.ndarray, goal: int, out: np.ndarray) -> None:
@@ -24,125 +22,13 @@ def bfs_field(neighbors: np.ndarray, goal: int, out: np.ndarray) -> None:
     bfs_field_jit(neighbors, goal, out)
 
 
-def bfs_field_numpy(neighbors: np.ndarray, goal: int, out: np.ndarray) -> None:
-    """The same BFS, layer by layer in NumPy: no JIT, for the edge runtime (small on-board
-    computers; the edge process stays far below numba's memory footprint)."""
-    out[:] = UNREACHABLE
-    if neighbors[goal, 0] < 0:
-        return
-    out[goal] = 0
-    frontier = np.array([goal], np.int64)
-    d = 0
-    while frontier.size:
-        d += 1
-        nxt = neighbors[frontier, 1:].ravel()
-        nxt = nxt[nxt >= 0]
-        nxt = nxt[out[nxt] == UNREACHABLE]
-        if not nxt.size:
-            break
-        nxt = np.unique(nxt)
-        out[nxt] = d
-        frontier = nxt
-
-
-class BitBFS:
-    """The same BFS with the grid as one Python integer, a bit per cell: a whole BFS layer is
-    four shifts and masks of that integer (a few microseconds on a 64x64 map) instead of a
-    gather, a filter and a sort over the frontier. The distances are assembled at the end from
-    their binary digits (one OR per set bit of each layer's distance). For the edge runtime: no
-    JIT, ~3x faster than :func:`bfs_field_numpy` on the benchmark maps, identical fields."""
-
-    def __init__(self, neighbors: np.ndarray, width: int):
-        n = len(neighbors)
-        idx = np.arange(n)
-        steps = (-width, width, -1, 1)  # up, down, left, right: neighbors[:, 1:]
-        for k, dk in enumerate(steps, start=1):
-            col = neighbors[:, k]
-            if not np.all((col < 0) | (col == idx + dk)):
-                raise ValueError("BitBFS: neighbor table is not a 4-connected row-major grid")
-        self.n, self.width, self.nbytes = n, int(width), (n + 7) // 8
-        self.free = neighbors[:, 0] >= 0
-        self.up, self.down, self.left, self.right = (self._int(neighbors[:, k] >= 0) for k in range(1, 5))
-
-    def _int(self, mask: np.ndarray) -> int:
-        return int.from_bytes(np.packbits(mask, bitorder="little").tobytes(), "little")
-
-    def __call__(self, neighbors: np.ndarray, goal: int, out: np.ndarray) -> None:
-        out[:] = UNREACHABLE
-        if not self.free[goal]:
-            return
-        w, up, down, left, right = self.width, self.up, self.down, self.left, self.right
-        frontier = visited = 1 << int(goal)
-        planes: list[int] = []  # planes[k]: cells whose distance has bit k set
-        d = 0
-        while True:
-            nxt = (((frontier & up) >> w) | ((frontier & down) << w) | ((frontier & left) >> 1)
-                   | ((frontier & right) << 1)) & ~visited
-            if not nxt:
-                break
-            d += 1
-            visited |= nxt
-            frontier = nxt
-            k, v = 0, d
-            while v:
-                if v & 1:
-                    if k == len(planes):
-                        planes.append(0)
-                    planes[k] |= nxt
-                v >>= 1
-                k += 1
-        nb = self.nbytes
-        buf = b"".join(p.to_bytes(nb, "little") for p in (visited, *planes))
-        bits = np.unpackbits(np.frombuffer(buf, np.uint8), bitorder="little").reshape(len(planes) + 1, -1)[:, :self.n]
-        dist = np.zeros(self.n, np.int32)
-        for k in range(len(planes)):
-            dist |= bits[k + 1].astype(np.int32) << k
-        np.copyto(out, dist, where=bits[0].astype(bool))
-
-
-class DistanceCache:
-    """LRU cache of distance fields keyed by goal cell.
+class DistanceCache(FieldCache):
+    """LRU cache of distance fields keyed by goal cell, filled by the compiled BFS
+    (``compiled=False``: the NumPy BFS of :class:`FieldCache`, identical fields).
 
     ``max_bytes`` bounds memory (default 128 MiB): den520d fields are 256 KiB each, so
     about 500 of them stay resident; small maps keep thousands.
     """
 
     def __init__(self, grid: Grid, max_bytes: int = 128 * 2**20, compiled: bool = True):
-        self.grid = grid
-        self._nbr = grid.neighbors
-        self._fields: OrderedDict[int, np.ndarray] = OrderedDict()
-        self.max_fields = max(8, max_bytes // (4 * grid.size))
-        self.computed = 0  # number of BFS runs (for benchmarks and tests)
-        if compiled:
-            self._bfs = bfs_field
-        else:
-            try:
-                self._bfs = BitBFS(grid.neighbors, grid.width)
-            except ValueError:
-                self._bfs = bfs_field_numpy
-
-    def field(self, goal: int) -> np.ndarray:
-        goal = int(goal)
-        f = self._fields.get(goal)
-        if f is not None:
-            self._fields.move_to_end(goal)
-            return f
-        f = np.empty(self.grid.size, dtype=np.int32)
-        self._bfs(self._nbr, goal, f)
-        self.computed += 1
-        self._fields[goal] = f
-        if len(self._fields) > self.max_fields:
-            self._fields.popitem(last=False)
-        return f
-
-    def stack(self, goals: np.ndarray) -> np.ndarray:
-        """(len(goals), H*W) int32 fields, one row per goal (rows may repeat)."""
-        goals = np.asarray(goals, dtype=np.int64)
-        uniq, inv = np.unique(goals, return_inverse=True)
-        rows = np.stack([self.field(g) for g in uniq]) if len(uniq) else np.empty((0, self.grid.size), np.int32)
-        return rows[inv]
-
-    def distances(self, starts: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        """Shortest-path length from each start to its goal."""
-        starts = np.asarray(starts, dtype=np.int64)
-        return np.array([self.field(g)[s] for s, g in zip(starts, np.asarray(goals))], dtype=np.int64)
+        super().__init__(grid, max_bytes, bfs_field if compiled else None)
