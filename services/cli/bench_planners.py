@@ -1,20 +1,20 @@
 """``cdc bench pibt`` and ``cdc bench odrm``: the centralized planners' benchmarks.
 
-``bench pibt``: our compiled PIBT (all agents connected, deterministic moves, ideal channel) against
-the reference Python PIBT of the PyPI package ``pymapf`` (``pymapf.algorithms.pibt.pibt_step``,
-installed only for the benchmark; skipped with a message when absent) and against ``odrm-astar``
-on the same instances: TNCT, per-step planning time (mean, p99) and the whole run's planning
-time with the distance tables included.
+``bench pibt``: PIBT with every agent connected (an ideal channel at r_ch = 1, deterministic
+moves) in three versions on the same instances: ours as ``--controller pibt`` runs it (a tuned
+variant: aging-distance priorities, best of 4 randomized samples per step), our plain PIBT (the
+paper's lifelong PIBT: elapsed-time priorities, one sample) and the reference Python PIBT of the
+PyPI package ``pymapf`` 0.9.0 (``pymapf.algorithms.pibt.pibt_step``, installed by ``make setup``;
+missing, it is an error, never a silent skip), and ``odrm-astar`` for TNCT: TNCT, per-step
+planning time (mean, p99) and the whole run's planning time with the distance tables included.
 
 ``bench odrm``: ``odrm-astar`` versus ``local-astar`` at r_ch = 1 with a perfect channel on the
 benchmark maps (TNCT mean and 95 % confidence interval over seeds), and the per-step time of
 ``odrm-astar`` versus r_ch and map size (the paper's runtime-scaling figure, written as a PNG).
 
-Episodes run through the project's batch runner (``services.runner.batch.BatchRun``) when the
-cloud link (``services.runner.link``) is available; without it they run through
-:func:`ideal_episode`, which emulates an ideal channel: each step ``round(r_ch N)`` agents,
-uniformly drawn (seeded), have a successful UL-DL exchange, the cloud's belief is their true
-position, and their cloud action overrides the local one.
+Every episode, the reference's included, runs through the product's batch runner
+(``services.runner.batch.BatchRun``) and its cloud link (``services.runner.link.CloudLink``) with
+``--channel ideal``: the planner under test is the cloud controller behind the link.
 """
 from __future__ import annotations
 
@@ -41,80 +41,22 @@ def _maps_dir(maps_dir: str | None) -> str | None:
     return None
 
 
-def _link_available() -> bool:
-    try:
-        import services.runner.link  # noqa: F401
-    except ModuleNotFoundError:
-        return False
-    return True
-
-
-def make_cloud(controller: str, tau_ms: float = 20.0, **kw):
-    from services.runner.controllers import CONTROLLERS
-
-    spec = CONTROLLERS[controller]
-    return spec.make_cloud(tau_ms=tau_ms, **kw)
-
-
-def ideal_episode(map_spec: str, agents: int, seed: int, controller: str, rch: float = 1.0,
-                  eps: tuple = (0.05, 0.05, 0.0), steps: int = 128, tau_ms: float = 20.0,
-                  maps_dir: str | None = None, cloud=None, on_step=None) -> dict:
-    """One episode with an emulated ideal channel; returns TNCT and the cloud's per-step plan times."""
-    from services.mapf.controller import CloudView, combine, select_actions
-    from services.mapf.env import EnvConfig, LifelongEnv
-    from services.mapf.maps import resolve_map
-    from services.runner.controllers import CONTROLLERS
-
-    grid = resolve_map(map_spec, _maps_dir(maps_dir))
-    env = LifelongEnv(grid, EnvConfig(agents=agents, steps=steps, seed=seed, eps=eps))
-    spec = CONTROLLERS[controller]
-    edge = spec.make_edge()
-    edge.reset(grid, np.arange(agents), env.cache, seed)
-    if cloud is None and spec.cloud is not None:
-        cloud = spec.make_cloud(tau_ms=tau_ms)
-    if cloud is not None:  # its own distance fields, as in service mode: its tables are its cost
-        from services.mapf.heuristics import DistanceCache
-
-        cloud.reset(grid, agents, DistanceCache(grid), seed)
-    rng = np.random.default_rng([seed, 77])
-    k = int(round(rch * agents))
-    plan_s = []
-    t_run = time.perf_counter()
-    while not env.done:
-        obs = env.observe()
-        logits = edge.act(obs)
-        if cloud is not None and k > 0:
-            conn = np.zeros(agents, bool)
-            conn[rng.choice(agents, size=k, replace=False) if k < agents else np.arange(agents)] = True
-            view = CloudView(env.t, obs.positions.copy(), np.full(agents, env.t), obs.goals.copy(), conn.copy(),
-                             conn.copy())
-            t0 = time.perf_counter()
-            cl = cloud.plan(view)
-            plan_s.append(time.perf_counter() - t0)
-            logits = combine(logits, cl, conn, cloud.mode)
-        actions = select_actions(logits, obs.mask, False)
-        info = env.step(actions)
-        if on_step is not None:
-            on_step(env, obs, actions, info)
-    out = {"tnct": int(env.episode.completed), "plan_s": plan_s, "wall_s": time.perf_counter() - t_run,
-           "events": dict(env.episode.event_counts), "map": grid.name}
-    if cloud is not None and hasattr(cloud, "summary"):
-        out["cloud"] = cloud.summary()
-    return out
-
-
 def episode(map_spec: str, agents: int, seed: int, controller: str, rch: float = 1.0, eps=(0.05, 0.05, 0.0),
-            steps: int = 128, tau_ms: float = 20.0, maps_dir: str | None = None) -> dict:
-    """An episode through the batch runner with an ideal channel when the link exists, else emulated."""
-    if not _link_available() or controller == "local-astar":
-        return ideal_episode(map_spec, agents, seed, controller, rch, eps, steps, tau_ms, maps_dir)
+            steps: int = 128, tau_ms: float = 20.0, maps_dir: str | None = None, cloud=None,
+            own_cloud_tables: bool = False, all_connected: bool = False) -> dict:
+    """One episode through the batch runner with an ideal channel (``--channel ideal``).
+
+    ``cloud``: the cloud controller to put behind the link (default: the registry's for
+    ``controller``); ``own_cloud_tables``: the cloud builds its own distance fields (they are its
+    cost, as in service mode); ``all_connected``: fail unless every agent's UL-DL exchange succeeds
+    at every step (what "every agent connected" claims)."""
     from services.runner.batch import BatchRun
     from services.runner.config import RunConfig
 
     cfg = RunConfig(map=map_spec, agents=agents, steps=steps, seed=seed, controller=controller, rch=rch,
                     channel="ideal", eps_stay=eps[0], eps_side=eps[1], eps_back=eps[2], tau_ms=tau_ms,
                     maps_dir=_maps_dir(maps_dir))
-    run = BatchRun(cfg)
+    run = BatchRun(cfg, cloud=cloud, own_cloud_tables=own_cloud_tables)
     cloud = getattr(run.link, "cloud", None)
     plan_s = []
     if cloud is not None:  # time every plan call
@@ -127,7 +69,13 @@ def episode(map_spec: str, agents: int, seed: int, controller: str, rch: float =
             return r
 
         cloud.plan = timed
-    s = run.run()
+
+    def check(rec):
+        if not rec.link.connected.all():
+            raise RuntimeError(f"step {rec.t}: {int((~rec.link.connected).sum())} agents not connected on the "
+                               "ideal channel at r_ch = 1")
+
+    s = run.run(check if all_connected else None)
     out = {"tnct": int(s["tnct"]), "plan_s": plan_s, "wall_s": s["wall_s"], "events": s["events"], "map": s["map"]}
     if cloud is not None and hasattr(cloud, "summary"):
         out["cloud"] = cloud.summary()
@@ -149,171 +97,129 @@ def mean_ci95(x) -> tuple[float, float]:
 # ---------------------------------------------------------------------- bench pibt
 def _warm_numba(controller: str) -> None:
     """Compile (or load from the numba cache) the kernels once, outside every timing."""
-    ideal_episode("gen:empty:8x8", 4, 0, controller, eps=(0.0, 0.0, 0.0), steps=2)
+    episode("gen:empty:8x8", 4, 0, controller, eps=(0.0, 0.0, 0.0), steps=2)
 
 
-def pymapf_episode(map_spec: str, agents: int, seed: int, steps: int = 128, maps_dir: str | None = None) -> dict:
-    """The same lifelong instance driven by pymapf's reference PIBT (``pibt_step``), deterministic moves.
-
-    Priorities as in pymapf's own PIBT solver (steps away from the goal plus a fixed per-agent
-    offset; reset when the goal is reached); distance tables with pymapf's ``distance_table`` (one
-    per new goal, timed apart from planning).
-    """
-    import random
-
-    from pymapf.algorithms.pibt import pibt_step
-    from pymapf.algorithms.search import distance_table
-    from pymapf.core.grid import GridMap
-
-    from services.mapf.env import EnvConfig, LifelongEnv
-    from services.mapf.maps import resolve_map
-
-    grid = resolve_map(map_spec, _maps_dir(maps_dir))
-    env = LifelongEnv(grid, EnvConfig(agents=agents, steps=steps, seed=seed, eps=(0.0, 0.0, 0.0)))
-    gm = GridMap(grid.obstacles.astype(int).tolist())
-    w = grid.width
-    names = [f"a{i}" for i in range(agents)]
-    base = {nm: i / (agents + 1) for i, nm in enumerate(names)}
-    prio = dict(base)
-    tables: dict = {}
-    goals_rc: dict = {}
-    rng = random.Random(seed)
-    tables_s = 0.0
-    plan_s = []
-    failures = 0
-
-    def distance(name, cell):
-        return tables[name].get(cell, float("inf"))
-
-    while not env.done:
-        pos = env.pos
-        t0 = time.perf_counter()
-        for i, nm in enumerate(names):
-            g = (int(env.goals[i]) // w, int(env.goals[i]) % w)
-            if goals_rc.get(nm) != g:
-                goals_rc[nm] = g
-                tables[nm] = distance_table(gm, g)
-                prio[nm] = base[nm]
-        tables_s += time.perf_counter() - t0
-        positions = {nm: (int(pos[i]) // w, int(pos[i]) % w) for i, nm in enumerate(names)}
-        t0 = time.perf_counter()
-        nxt = pibt_step(gm, names, positions, goals_rc, prio, distance, rng=rng)
-        plan_s.append(time.perf_counter() - t0)
-        actions = np.zeros(agents, np.int64)
-        if nxt is None:
-            failures += 1
-        else:
-            cells = np.array([nxt[nm][0] * w + nxt[nm][1] for nm in names], np.int64)
-            hit = grid.neighbors[pos] == cells[:, None]
-            actions = np.argmax(hit, axis=1).astype(np.int64)
-        env.step(actions)
-        for nm in names:
-            prio[nm] += 1  # goals reached are reset above, when the new goal is seen
-    return {"tnct": int(env.episode.completed), "plan_s": plan_s, "tables_s": tables_s, "failures": failures,
-            "events": dict(env.episode.event_counts)}
+def _pibt_timed(map_spec, agents, seed, steps, tau_ms, maps_dir, make_cloud, repeats) -> dict:
+    """``repeats`` identical episodes of one planner (all connected, deterministic moves) through the
+    batch runner; per-step planning time as the per-step minimum over repeats (timeit's rule: it
+    rejects interference from other processes on a shared machine)."""
+    plan, whole, tables, tnct = [], [], [], []
+    for _ in range(repeats):
+        cloud = make_cloud()
+        ep = episode(map_spec, agents, seed, "pibt", 1.0, (0.0, 0.0, 0.0), steps, tau_ms, maps_dir, cloud=cloud,
+                     own_cloud_tables=True, all_connected=True)
+        tnct.append(ep["tnct"])
+        p = np.asarray(cloud.plan_s) * 1e3
+        if hasattr(cloud, "tables_step_s"):  # ours: plan() includes the distance tables of new goals
+            plan.append(p - np.asarray(cloud.tables_step_s) * 1e3)
+            whole.append(p)
+            tables.append(float(cloud.core.tables_s))
+        else:  # the reference times pibt_step alone and its tables apart
+            plan.append(p)
+            whole.append(p)
+            tables.append(float(cloud.tables_s))
+    if len(set(tnct)) != 1:
+        raise RuntimeError(f"{make_cloud}: PIBT episodes must be deterministic for a seed, got TNCT {tnct}")
+    ps = np.min(plan, axis=0)
+    ws = np.min(whole, axis=0)
+    tab = min(tables)
+    run_s = float(ws.sum() / 1e3) + (0.0 if hasattr(cloud, "tables_step_s") else tab)
+    return {"tnct": tnct[0], "plan_ms_mean": float(ps.mean()), "plan_ms_p99": float(np.percentile(ps, 99)),
+            "run_plan_s": run_s, "tables_s": tab, "events": ep["events"], "cloud": cloud}
 
 
 def bench_pibt(map_spec: str = "random-64-64-20", agents: int = 256, seeds: int = 5, steps: int = 128,
                maps_dir: str | None = None, reference: bool = True, odrm: bool = True, tau_ms: float = 20.0,
                progress: bool = False, repeats: int = 3) -> dict:
-    from services.mapf.pibt import Pibt  # noqa: F401  (import errors surface before any timing)
+    from cloud_server.pibt_controller import PibtController
 
-    _warm_numba("pibt")
-    have_ref = False
-    ref_reason = "reference not run (--no-reference)"
+    make_ref = None
     if reference:
-        try:
-            import pymapf.algorithms.pibt  # noqa: F401
+        from services.bench.pymapf_ref import PymapfPibt, load_pymapf
 
-            have_ref = True
-        except ModuleNotFoundError:
-            ref_reason = ("reference skipped: the PyPI package pymapf is not installed "
-                          "(pip install --no-deps pymapf; it is not a dependency of the product)")
+        load_pymapf()  # ReferenceMissing before any timing
+        make_ref = PymapfPibt
+    _warm_numba("pibt")
     rows = []
     for s in range(seeds):
-        from cloud_server.pibt_controller import PibtController
-
-        # Deterministic: every repeat makes the same decisions; the per-step minimum over repeats
-        # rejects interference from other processes on a shared machine (timeit's rule).
-        whole, plan, tnct_r = [], [], []
-        for _ in range(repeats):
-            cloud = PibtController()
-            ours = ideal_episode(map_spec, agents, s, "pibt", 1.0, (0.0, 0.0, 0.0), steps, tau_ms, maps_dir,
-                                 cloud=cloud)
-            w = np.asarray(cloud.plan_s) * 1e3
-            whole.append(w)
-            plan.append(w - np.asarray(cloud.tables_step_s) * 1e3)  # planning alone, as pibt_step is timed
-            tnct_r.append(ours["tnct"])
-        assert len(set(tnct_r)) == 1, "PIBT episodes must be deterministic for a seed"
-        whole = np.min(whole, axis=0)
-        ps = np.min(plan, axis=0)
-        row = {"seed": s, "tnct": ours["tnct"], "plan_ms_mean": float(ps.mean()),
-               "plan_ms_p99": float(np.percentile(ps, 99)), "run_plan_s": float(whole.sum() / 1e3),
-               "tables_s": float(cloud.core.tables_s),
+        ours = _pibt_timed(map_spec, agents, s, steps, tau_ms, maps_dir, PibtController, repeats)
+        row = {"seed": s, "tnct": ours["tnct"], "plan_ms_mean": ours["plan_ms_mean"],
+               "plan_ms_p99": ours["plan_ms_p99"], "run_plan_s": ours["run_plan_s"], "tables_s": ours["tables_s"],
                "conflicts": int(ours["events"]["vertex"] + ours["events"]["edge"])}
-        plain = PibtController(priority="elapsed", samples=1)  # the paper's lifelong PIBT, for comparison
-        pe = ideal_episode(map_spec, agents, s, "pibt", 1.0, (0.0, 0.0, 0.0), steps, tau_ms, maps_dir, cloud=plain)
-        row["plain_tnct"] = pe["tnct"]
-        if have_ref:
-            rps, rtab = [], []
-            for _ in range(repeats):
-                ref = pymapf_episode(map_spec, agents, s, steps, maps_dir)
-                rps.append(np.asarray(ref["plan_s"]) * 1e3)
-                rtab.append(ref["tables_s"])
-            rp = np.min(rps, axis=0)
-            row.update(ref_tnct=ref["tnct"], ref_plan_ms_mean=float(rp.mean()),
-                       ref_plan_ms_p99=float(np.percentile(rp, 99)), ref_tables_s=float(min(rtab)),
-                       ref_run_s=float(rp.sum() / 1e3 + min(rtab)), ref_failures=ref["failures"])
+        # the paper's lifelong PIBT: elapsed-time priorities, one sample
+        plain = _pibt_timed(map_spec, agents, s, steps, tau_ms, maps_dir,
+                            lambda: PibtController(priority="elapsed", samples=1), repeats)
+        row.update(plain_tnct=plain["tnct"], plain_plan_ms_mean=plain["plan_ms_mean"],
+                   plain_plan_ms_p99=plain["plan_ms_p99"], plain_run_plan_s=plain["run_plan_s"])
+        if make_ref is not None:
+            ref = _pibt_timed(map_spec, agents, s, steps, tau_ms, maps_dir, make_ref, repeats)
+            row.update(ref_tnct=ref["tnct"], ref_plan_ms_mean=ref["plan_ms_mean"], ref_plan_ms_p99=ref["plan_ms_p99"],
+                       ref_tables_s=ref["tables_s"], ref_run_s=ref["run_plan_s"], ref_failures=ref["cloud"].failures)
         if odrm:
             od = episode(map_spec, agents, s, "odrm-astar", 1.0, (0.0, 0.0, 0.0), steps, tau_ms, maps_dir)
             row["odrm_tnct"] = od["tnct"]
         rows.append(row)
         if progress:
             print(json.dumps(row), file=sys.stderr)
+
+    def mean(k):
+        return float(np.mean([r[k] for r in rows]))
+
+    def worst(k):
+        return float(np.max([r[k] for r in rows]))
+
     agg = {"map": map_spec, "agents": agents, "seeds": seeds, "steps": steps, "repeats": repeats,
-           "tnct": float(np.mean([r["tnct"] for r in rows])),
-           "plan_ms_mean": float(np.mean([r["plan_ms_mean"] for r in rows])),
-           "plan_ms_p99": float(np.max([r["plan_ms_p99"] for r in rows])),
-           "run_plan_s": float(np.max([r["run_plan_s"] for r in rows])),
-           "plain_tnct": float(np.mean([r["plain_tnct"] for r in rows]))}
+           "tnct": mean("tnct"), "plan_ms_mean": mean("plan_ms_mean"), "plan_ms_p99": worst("plan_ms_p99"),
+           "run_plan_s": worst("run_plan_s"), "plain_tnct": mean("plain_tnct"),
+           "plain_plan_ms_mean": mean("plain_plan_ms_mean"), "plain_plan_ms_p99": worst("plain_plan_ms_p99"),
+           "plain_run_plan_s": worst("plain_run_plan_s")}
     checks = {"plan_ms_mean<=1.0": agg["plan_ms_mean"] <= 1.0, "plan_ms_p99<=2.5": agg["plan_ms_p99"] <= 2.5,
               "run<=0.5s": agg["run_plan_s"] <= 0.5}
-    if have_ref:
-        agg["ref_tnct"] = float(np.mean([r["ref_tnct"] for r in rows]))
-        agg["ref_plan_ms_mean"] = float(np.mean([r["ref_plan_ms_mean"] for r in rows]))
-        agg["ref_plan_ms_p99"] = float(np.max([r["ref_plan_ms_p99"] for r in rows]))
-        agg["ref_run_s"] = float(np.mean([r["ref_run_s"] for r in rows]))
-        agg["ref_tables_s"] = float(np.mean([r["ref_tables_s"] for r in rows]))
+    if make_ref is not None:
+        agg.update(ref_tnct=mean("ref_tnct"), ref_plan_ms_mean=mean("ref_plan_ms_mean"),
+                   ref_plan_ms_p99=worst("ref_plan_ms_p99"), ref_run_s=mean("ref_run_s"),
+                   ref_tables_s=mean("ref_tables_s"))
         checks["tnct_within_5pct_of_ref"] = abs(agg["tnct"] - agg["ref_tnct"]) <= 0.05 * agg["ref_tnct"]
+        checks["plain_tnct_within_5pct_of_ref"] = abs(agg["plain_tnct"] - agg["ref_tnct"]) <= 0.05 * agg["ref_tnct"]
     if odrm:
-        agg["odrm_tnct"] = float(np.mean([r["odrm_tnct"] for r in rows]))
+        agg["odrm_tnct"] = mean("odrm_tnct")
         checks["tnct>=odrm"] = agg["tnct"] >= agg["odrm_tnct"]
-    return {"rows": rows, "summary": agg, "checks": checks, "reference": "pymapf.algorithms.pibt.pibt_step"
-            if have_ref else ref_reason}
+    return {"rows": rows, "summary": agg, "checks": checks,
+            "reference": "pymapf.algorithms.pibt.pibt_step" if make_ref is not None else "not run (--no-reference)",
+            "runner": "services.runner.batch.BatchRun + services.runner.link.CloudLink, --channel ideal, r_ch 1"}
 
 
 def _print_pibt(res: dict) -> None:
     a = res["summary"]
     print(f"bench pibt  map {a['map']}  N {a['agents']}  steps {a['steps']}  seeds {a['seeds']}  "
           f"(all connected, ideal channel, deterministic moves; per-step minimum over {a['repeats']} repeats)")
+    print(f"  every planner runs through {res['runner']}")
     hdr = f"  {'':10s} {'TNCT':>8s} {'plan ms mean':>13s} {'plan ms p99':>12s} {'run s (tables incl.)':>21s}"
     print(hdr)
     print(f"  {'ours':10s} {a['tnct']:8.1f} {a['plan_ms_mean']:13.3f} {a['plan_ms_p99']:12.3f} {a['run_plan_s']:21.3f}"
-          f"   (aging-distance priority, best of 4 samples)")
-    print(f"  {'ours plain':10s} {a['plain_tnct']:8.1f}   (elapsed priority, 1 sample: the paper's lifelong PIBT)")
+          f"   (tuned variant, as --controller pibt: aging-distance priority, best of 4 samples)")
+    print(f"  {'ours plain':10s} {a['plain_tnct']:8.1f} {a['plain_plan_ms_mean']:13.3f} {a['plain_plan_ms_p99']:12.3f} "
+          f"{a['plain_run_plan_s']:21.3f}   (elapsed priority, 1 sample: the paper's lifelong PIBT)")
     if "ref_tnct" in a:
         print(f"  {'pymapf':10s} {a['ref_tnct']:8.1f} {a['ref_plan_ms_mean']:13.3f} {a['ref_plan_ms_p99']:12.3f} "
-              f"{a['ref_run_s']:21.3f}   (tables {a['ref_tables_s']:.3f} s)")
+              f"{a['ref_run_s']:21.3f}   (pymapf 0.9.0 pibt_step; tables {a['ref_tables_s']:.3f} s)")
     else:
-        print(f"  {res['reference']}")
+        print(f"  pymapf     {res['reference']}")
     if "odrm_tnct" in a:
         print(f"  {'odrm-astar':10s} {a['odrm_tnct']:8.1f}")
     print("  checks: " + "  ".join(f"{k} {'ok' if v else 'FAIL'}" for k, v in res["checks"].items()))
 
 
 def cmd_bench_pibt(args: argparse.Namespace) -> int:
-    res = bench_pibt(args.map, args.agents, args.seeds, args.steps, args.maps_dir, not args.no_reference,
-                     not args.no_odrm, args.tau_ms, progress=args.verbose, repeats=args.repeats)
+    from services.bench.pymapf_ref import ReferenceMissing
+
+    try:
+        res = bench_pibt(args.map, args.agents, args.seeds, args.steps, args.maps_dir, not args.no_reference,
+                         not args.no_odrm, args.tau_ms, progress=args.verbose, repeats=args.repeats)
+    except ReferenceMissing as e:
+        print(f"cdc: error: {e}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(res))
     else:
@@ -327,7 +233,7 @@ def bench_odrm(maps=BENCH_MAPS, agents=(64, 128), seeds: int = 10, steps: int = 
                maps_dir: str | None = None, plot: str | None = "odrm_scaling.png", progress: bool = False,
                tnct: bool = True, scaling: bool = True, scaling_taus: tuple = ()) -> dict:
     out = {"tnct": [], "scaling": [], "tau_ms": tau_ms, "steps": steps,
-           "link": "services.runner.link (ideal channel)" if _link_available() else "emulated ideal channel"}
+           "link": "services.runner.link (ideal channel)"}
     if tnct:
         for mp in maps:
             for n in agents:
@@ -456,7 +362,8 @@ def add_bench_planners(bsub) -> None:
     p.add_argument("--tau-ms", type=float, default=20.0, help="odrm-astar budget for the TNCT comparison")
     p.add_argument("--repeats", type=int, default=3,
                    help="timed repeats per instance; per-step minimum (rejects interference)")
-    p.add_argument("--no-reference", action="store_true", help="skip pymapf")
+    p.add_argument("--no-reference", action="store_true",
+                   help="do not run pymapf (without this flag a missing pymapf is an error)")
     p.add_argument("--no-odrm", action="store_true", help="skip the odrm-astar TNCT comparison")
     p.add_argument("--json", action="store_true")
     p.add_argument("--verbose", action="store_true", help="print each seed's row to stderr")

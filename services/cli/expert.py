@@ -4,10 +4,12 @@
 
 The expert is a cloud controller that sees every agent (a perfect channel at r_ch = 1: every
 agent's true position, every goal): ``odrm`` is ``odrm-astar`` (ODrM* in the conflict windows,
-A* elsewhere), ``pibt`` is ``pibt``. Each step every agent's egocentric observation is recorded
-with its legality mask and the expert's action, chosen by the very rule execution uses
-(``select_actions`` on the expert's logits under that mask), so a recorded action is always legal
-and is exactly the action the environment then executes. Episode ``e`` uses seed ``seed + e``.
+A* elsewhere), ``pibt`` is ``pibt``. The episodes run through the batch runner
+(``services.runner.batch.BatchRun``: the expert is the cloud controller behind the link, on an
+ideal channel at r_ch = 1, so every agent's exchange succeeds). Each step every agent's egocentric
+observation is recorded with its legality mask and the action the step executed (the expert's,
+chosen by the rule execution uses: masked selection under that mask), so a recorded action is
+always legal and is exactly the action the environment executes. Episode ``e`` uses seed ``seed + e``.
 
 The ``.npz`` holds one row per (episode, step, agent):
 
@@ -35,11 +37,8 @@ def record(controller: str, map_spec: str, agents: int, episodes: int, steps: in
            fov: int = 7, eps: tuple = (0.05, 0.05, 0.0), tau_ms: float = 20.0, maps_dir: str | None = None,
            scen: str | None = None, progress: bool = True) -> dict:
     """Run the expert and return the demonstration arrays (see the module docstring)."""
-    from services.mapf.controller import CloudView, select_actions
-    from services.mapf.env import EnvConfig, LifelongEnv
-    from services.mapf.heuristics import DistanceCache
-    from services.mapf.maps import resolve_map
-    from services.mapf.movingai import read_scen
+    from services.runner.batch import BatchRun
+    from services.runner.config import RunConfig
     from services.runner.controllers import CONTROLLERS
 
     if controller not in EXPERTS:
@@ -49,9 +48,6 @@ def record(controller: str, map_spec: str, agents: int, episodes: int, steps: in
         raise ValueError(f"--controller: {name} is not available")
     if episodes < 1:
         raise ValueError(f"--episodes: must be >= 1, got {episodes}")
-    grid = resolve_map(map_spec, maps_dir)
-    scen_entries = read_scen(scen, grid) if scen else None
-    spec = CONTROLLERS[name]
     bar = None
     if progress:
         from tqdm import tqdm
@@ -59,31 +55,36 @@ def record(controller: str, map_spec: str, agents: int, episodes: int, steps: in
         bar = tqdm(total=episodes * steps, desc=f"expert {controller}", unit="step", file=sys.stderr)
     cols: dict[str, list] = {k: [] for k in ("fov", "goal_vec", "coords", "mask", "action", "agent", "step", "episode")}
     tnct = []
+
+    def on_step(rec, e):
+        # The expert must have decided every action: every agent's exchange succeeded (ideal channel, r_ch 1).
+        if not rec.link.connected.all():
+            raise RuntimeError(f"expert: step {rec.t}: {int((~rec.link.connected).sum())} agents without the "
+                               "expert's action")
+        obs = rec.obs
+        cols["fov"].append(obs.fov)
+        cols["goal_vec"].append(obs.goal_vec)
+        cols["coords"].append(obs.coords)
+        cols["mask"].append(obs.mask)
+        cols["action"].append(rec.actions)
+        cols["agent"].append(obs.agent_ids)
+        cols["step"].append(np.full(agents, obs.t, np.int64))
+        cols["episode"].append(np.full(agents, e, np.int64))
+        if bar is not None:
+            bar.update(1)
+
+    grid = None
     try:
         for e in range(episodes):
-            env = LifelongEnv(grid, EnvConfig(agents=agents, steps=steps, seed=seed + e, fov=fov, eps=eps),
-                              scen_entries)
-            cloud = spec.make_cloud(tau_ms=tau_ms)
-            cloud.reset(grid, agents, DistanceCache(grid), seed + e)
-            everyone = np.ones(agents, bool)
-            while not env.done:
-                obs = env.observe()
-                view = CloudView(env.t, obs.positions.copy(), np.full(agents, env.t, np.int64), obs.goals.copy(),
-                                 everyone.copy(), everyone.copy())
-                logits = cloud.plan(view)
-                actions = select_actions(logits, obs.mask, False)
-                cols["fov"].append(obs.fov)
-                cols["goal_vec"].append(obs.goal_vec)
-                cols["coords"].append(obs.coords)
-                cols["mask"].append(obs.mask)
-                cols["action"].append(actions)
-                cols["agent"].append(obs.agent_ids)
-                cols["step"].append(np.full(agents, env.t, np.int64))
-                cols["episode"].append(np.full(agents, e, np.int64))
-                env.step(actions)
-                if bar is not None:
-                    bar.update(1)
-            tnct.append(env.episode.completed)
+            # The product's own episode loop: the expert is the cloud controller behind the batch
+            # runner's link on an ideal channel at r_ch = 1, so it hears and answers every agent.
+            cfg = RunConfig(map=map_spec, maps_dir=maps_dir, scen=scen, agents=agents, steps=steps, seed=seed + e,
+                            fov=fov, eps_stay=eps[0], eps_side=eps[1], eps_back=eps[2], controller=name, rch=1.0,
+                            channel="ideal", tau_ms=tau_ms)
+            run = BatchRun(cfg, own_cloud_tables=True)
+            grid = run.grid
+            run.run(lambda rec, e=e: on_step(rec, e))
+            tnct.append(run.env.episode.completed)
     finally:
         if bar is not None:
             bar.close()

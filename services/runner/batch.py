@@ -38,6 +38,8 @@ class StepRecord:
     completed_total: int
     link: "object | None" = None  # services.runner.link.LinkStep when a channel is modelled
     timings: dict = field(default_factory=dict)
+    obs: "object | None" = None  # the step's Observation (before the step), for hooks such as cdc expert
+    actions: np.ndarray | None = None  # the actions executed
 
 
 def build_world(cfg: RunConfig, lean_cache: bool = False) -> tuple[Grid, LifelongEnv]:
@@ -54,19 +56,28 @@ def build_world(cfg: RunConfig, lean_cache: bool = False) -> tuple[Grid, Lifelon
 
 
 class BatchRun:
-    """A batch episode that can be stepped (the control plane streams it) or run to the end."""
+    """A batch episode that can be stepped (the control plane streams it) or run to the end.
 
-    def __init__(self, cfg: RunConfig):
+    This is the one episode loop: ``cdc run``, the control plane, ``cdc expert`` and the planner
+    benchmarks all drive their episodes through it (the last two with ``on_step`` hooks).
+    ``cloud``: a cloud controller instance to put behind the link instead of the registry's (a
+    benchmark's variant or reference planner); ``own_cloud_tables``: give the cloud its own
+    distance fields, as the cloud process has in service mode (its tables are then its own cost;
+    the default shares the env's, which changes no result).
+    """
+
+    def __init__(self, cfg: RunConfig, cloud=None, own_cloud_tables: bool = False):
         self.cfg = cfg.validate()
         self.grid, self.env = build_world(cfg)
         spec = CONTROLLERS[cfg.controller]
         self.edge = spec.make_edge()
         self.edge.reset(self.grid, np.arange(cfg.agents), self.env.cache, cfg.seed)
         self.link = None
-        if spec.cloud is not None:
+        if spec.cloud is not None or cloud is not None:
             from services.runner.link import CloudLink
 
-            self.link = CloudLink(cfg, self.grid, self.env.cache)
+            cache = DistanceCache(self.grid) if own_cloud_tables else self.env.cache
+            self.link = CloudLink(cfg, self.grid, cache, cloud=cloud)
         self.metrics = Metrics(cfg, self.grid)
         self.recorder = None
         if cfg.record:
@@ -92,7 +103,7 @@ class BatchRun:
         actions = edge_core.select(self.cfg.seed, obs, logits, self.edge.sample)  # the edge process's rule
         info = env.step(actions)
         rec = StepRecord(info.t, info, env.pos.copy(), env.goals.copy(), env.episode.completed, link_step,
-                         {"step": time.perf_counter() - t0})
+                         {"step": time.perf_counter() - t0}, obs, actions)
         self.metrics.add(rec)
         if self.recorder is not None:
             self.recorder.step(rec)

@@ -42,12 +42,13 @@ class LinkStep:
 
 
 class CloudLink:
-    def __init__(self, cfg: RunConfig, grid: Grid, cache: DistanceCache):
+    def __init__(self, cfg: RunConfig, grid: Grid, cache: DistanceCache, cloud=None):
+        """``cloud``: a cloud controller instance to use instead of the registry's (benchmarks)."""
         self.cfg = cfg
         self.grid = grid
         spec = CONTROLLERS[cfg.controller]
         self.channel = ChannelCore(grid, cfg, hidden_dim=getattr(spec.make_edge(), "hidden_dim", 0) or 0)
-        self.cloud = CONTROLLERS[cfg.controller].make_cloud(tau_ms=cfg.tau_ms)
+        self.cloud = CONTROLLERS[cfg.controller].make_cloud(tau_ms=cfg.tau_ms) if cloud is None else cloud
         self.cloud.reset(grid, cfg.agents, cache, cfg.seed)
         self.belief = Belief(cfg.agents)
         self.totals = empty_packets()
