@@ -3,20 +3,29 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed
 
-.PHONY: setup run test bench clean
+.PHONY: setup run test test-fast bench clean
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip
+	# torch for training and for the test that an edge process imports none of numba, scipy, torch
+	# while they are importable (installed first, so the project's own install keeps its pin).
+	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[test]'
 	# The benchmark reference, POGEMA 1.4.0, pins numpy<=1.26 and pydantic 1; it runs fine on
 	# numpy 2 and pydantic.v1 (see services/bench/pogema_ref.py), so it is installed without its pins.
 	$(PY) -m pip install -q --no-deps pogema==1.4.0 gymnasium==0.28.1 jax-jumpy==1.0.0 farama-notifications cloudpickle
+	# The PIBT reference of `cdc bench pibt`, pymapf 0.9.0 (its core needs nothing; extras not wanted).
+	$(PY) -m pip install -q --no-deps pymapf==0.9.0
+	$(PY) -c 'from pymapf.algorithms.pibt import pibt_step; from pymapf.algorithms.search import distance_table'
 	# Headless Chromium for the dashboard browser test (Debian packages; skipped where apt is absent).
 	command -v chromium >/dev/null 2>&1 || ! command -v apt-get >/dev/null 2>&1 || \
 		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null)
+	# The PostgreSQL server for tests/test_api_postgres.py (a throwaway server per test run; skipped where apt is absent).
+	command -v initdb >/dev/null 2>&1 || ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || ! command -v apt-get >/dev/null 2>&1 || \
+		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null)
 	touch $(STAMP)
 
 run: setup
@@ -25,6 +34,11 @@ run: setup
 test: setup
 	.venv/bin/lint-imports --no-logo  # the floors of DESIGN.md (pyproject.toml [tool.importlinter])
 	$(PY) -m pytest
+
+# The same suite without the tests marked `slow` (service-mode soaks, browser, real kills, PostgreSQL).
+test-fast: setup
+	.venv/bin/lint-imports --no-logo
+	$(PY) -m pytest -m "not slow"
 
 bench: setup
 	.venv/bin/cdc bench sim
