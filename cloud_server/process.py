@@ -1,9 +1,9 @@
 """The cloud process: delivered UL in, DL out. Only moves bytes and keeps time; the belief and
 the plan come from :mod:`cloud_server.core` (the same calls batch mode makes).
 
-Per step it needs the task manager's goals (``state`` messages: the cloud reads only the goals
-field, it is the task manager) and the channel's ``ulrx`` (delivered UL packets and the agents
-it may answer). Its compute time travels with the DL batch so the channel can hold it against
+Per step it needs the task manager's goals (``goals`` messages: the cloud never subscribes to
+the world's ground-truth ``state``, so positions reach it only inside delivered UL packets) and
+the channel's ``ulrx`` (delivered UL packets and the agents it may answer). Its compute time travels with the DL batch so the channel can hold it against
 the cloud deadline: a slow cloud genuinely loses its DL.
 """
 from __future__ import annotations
@@ -19,14 +19,18 @@ from services.mapf.heuristics import DistanceCache
 from .core import Belief, dl_packets, ul_peers
 
 
+def subscriptions(keys) -> tuple[str, ...]:
+    """Everything the cloud hears: the task manager's goals, the channel's delivered UL, control."""
+    return (keys.goals, keys.ulrx, keys.control)
+
+
 def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, steps: int) -> dict:
     keys = node.keys
     _warm(controller)
     controller.reset(grid, num_agents, DistanceCache(grid), seed)
     belief = Belief(num_agents)
-    node.subscribe(keys.state)
-    node.subscribe(keys.ulrx)
-    node.subscribe(keys.control)
+    for key in subscriptions(keys):
+        node.subscribe(key)
     node.declare(keys.dltx)
     node.announce("cloud")
     goals: dict[int, np.ndarray] = {}
@@ -39,8 +43,8 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
         kind, msg, recv_ns, _ = item
         if kind == "control" and msg["cmd"] == "quit":
             break
-        if kind == "state":
-            goals[int(msg["t"])] = np.asarray(msg["goals"], np.int64)  # goals only: never positions
+        if kind == "goals":
+            goals[int(msg["t"])] = np.asarray(msg["goals"], np.int64)
         elif kind == "ulrx":
             pending[int(msg["t"])] = msg
         for t in sorted(t for t in pending if t in goals):

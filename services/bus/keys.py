@@ -24,6 +24,11 @@ class Keys:
         return f"{self.root}/state"
 
     @property
+    def goals(self) -> str:
+        """The task manager's current goals (world -> cloud): no positions, by construction."""
+        return f"{self.root}/goals"
+
+    @property
     def grants(self) -> str:
         return f"{self.root}/grants"
 

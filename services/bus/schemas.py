@@ -11,7 +11,8 @@ Kinds and their fields (all batched: one message per process and phase):
 =========  ============================================================================
 obs        t, t0 (step start, wall ns), fov_shape, rows, peers   (world -> one edge process;
            packed, see :func:`encode_obs_batch`; ``decode`` adds ``obs``, an Observation)
-state      t, pos (N,), goals (N,), completed, done        (world -> channel, recorder)
+state      t, pos (N,), goals (N,), completed, done        (world -> channel, recorder; never the cloud)
+goals      t, goals (N,)                                     (world's task manager -> cloud)
 grants     t, ul_ids, ul_rbs, dl_budget                      (channel -> edges)
 ulb        t, edge, packets {agent: bytes}, sent_ns          (edge -> channel)
 ulrx       t, packets {agent: bytes}, answer (ids), expect   (channel -> cloud)
@@ -36,6 +37,7 @@ MAX_MESSAGE_BYTES = 16 * 2**20
 REQUIRED = {
     "obs": ("t", "t0", "fov_shape", "rows", "peers"),
     "state": ("t", "pos", "goals", "completed", "done"),
+    "goals": ("t", "goals"),
     "grants": ("t", "ul_ids", "ul_rbs"),
     "ulb": ("t", "edge", "packets"),
     "ulrx": ("t", "packets", "answer"),

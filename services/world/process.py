@@ -1,8 +1,9 @@
 """The world service: ground truth and the step clock.
 
-Each step ``t``: publish ``state`` (positions for the radio, goals for the task manager) and one
-``obs`` message per edge process; collect ``intent`` messages until the intent deadline (or,
-in lockstep, from every live edge process); a missing intent is "stay"; step the environment
+Each step ``t``: publish one ``obs`` message per edge process, ``state`` (ground-truth
+positions, for the radio and the recorder; the cloud never subscribes to it) and ``goals`` (the
+task manager's current goals: all the cloud hears from the world); collect ``intent`` messages
+until the intent deadline (or, in lockstep, from every live edge process); a missing intent is "stay"; step the environment
 with exactly the batch-mode rules; publish per-step ``metrics``. At the end the world publishes
 the run summary (the same builder as batch mode).
 """
@@ -36,125 +37,172 @@ class _LinkView:
 
 
 def run_world(node: Node, cfg: RunConfig, timing: StepTiming, start_timeout: float = 60.0) -> dict:
-    grid, env = build_world(cfg, lean_cache=True)
-    keys = node.keys
-    parts = edge_partition(cfg.agents, cfg.edge_processes)
-    intents = _Intents(cfg.agents)
-    node.subscribe_callback(keys.intent_all, intents.on_message)
-    node.subscribe(keys.control)
-    node.watch_alive()
-    warmup()
-    gc.collect()
-    gc.freeze()  # long-lived state stays out of the cyclic GC's scans (no mid-run stalls)
-    node.declare(keys.state, keys.metrics, *(keys.obs(k) for k in range(len(parts))))
-    node.announce("world")
-    metrics = Metrics(cfg, grid)
+    loop = WorldLoop(node, cfg, timing)
+    start_ns = loop.wait_start(start_timeout)
+    if start_ns is None:
+        return {}
+    return loop.run(start_ns)
 
-    # Wait for the launcher's start (sent once every process is alive).
-    deadline = time.monotonic() + start_timeout
-    while True:
-        item = node.get(0.05)
-        if item and item[0] == "control" and item[1]["cmd"] == "start":
-            start_ns = int(item[1].get("start_ns") or time.time_ns())
-            break
-        if item and item[0] == "control" and item[1]["cmd"] == "quit":
-            return {}
-        if time.monotonic() > deadline:
-            raise TimeoutError("world: no start message")
 
-    missing_intents = 0
-    clock_slips: list[dict] = []
-    step_s: list[float] = []
-    overhead_s: list[float] = []
-    miss_steps = 0
-    faults: list[dict] = []
-    quit_requested = False
-    t0 = start_ns
-    for t in range(cfg.steps):
-        for name, up in node.alive_events():
+class WorldLoop:
+    """The world's step as a state machine on its main thread (intents are collected on zenoh's
+    callback thread by :class:`_Intents`): ``clock`` (faults, the step's start ``t0``, step t's
+    observations encoded) -> ``publish`` (obs fan-out, then the radio's state and the task
+    manager's goals) -> ``intents`` (until every live edge answered or the intent deadline) ->
+    ``apply`` (the environment steps with exactly the batch-mode rules; per-step metrics)."""
+
+    def __init__(self, node: Node, cfg: RunConfig, timing: StepTiming):
+        self.node, self.keys, self.cfg, self.timing = node, node.keys, cfg, timing
+        self.grid, self.env = build_world(cfg, lean_cache=True)
+        self.parts = edge_partition(cfg.agents, cfg.edge_processes)
+        self.intents = _Intents(cfg.agents)
+        node.subscribe_callback(self.keys.intent_all, self.intents.on_message)
+        node.subscribe(self.keys.control)
+        node.watch_alive()
+        warmup()
+        gc.collect()
+        gc.freeze()  # long-lived state stays out of the cyclic GC's scans (no mid-run stalls)
+        node.declare(self.keys.state, self.keys.goals, self.keys.metrics,
+                     *(self.keys.obs(k) for k in range(len(self.parts))))
+        node.announce("world")
+        self.metrics = Metrics(cfg, self.grid)
+        self.missing_intents = self.miss_steps = 0
+        self.clock_slips: list[dict] = []
+        self.step_s: list[float] = []
+        self.overhead_s: list[float] = []
+        self.faults: list[dict] = []
+        self.quit_requested = False
+
+    def wait_start(self, start_timeout: float) -> int | None:
+        """The launcher's start (sent once every process is alive): its ``start_ns``; None on quit."""
+        deadline = time.monotonic() + start_timeout
+        while True:
+            item = self.node.get(0.05)
+            if item and item[0] == "control" and item[1]["cmd"] == "start":
+                return int(item[1].get("start_ns") or time.time_ns())
+            if item and item[0] == "control" and item[1]["cmd"] == "quit":
+                return None
+            if time.monotonic() > deadline:
+                raise TimeoutError("world: no start message")
+
+    def run(self, start_ns: int) -> dict:
+        self.start_ns = start_ns
+        for t in range(self.cfg.steps):
+            self._faults(t)
+            t0, batch, msgs = self._clock(t)
+            published_ns = self._publish(batch, msgs)
+            complete = self._collect(t, t0)
+            if self.quit_requested:
+                break
+            self._apply(t, t0, complete, published_ns)
+        return self._finish()
+
+    # ------------------------------------------------------------------ stages
+    def _faults(self, t: int) -> None:
+        for name, up in self.node.alive_events():
             if (name.startswith("edge/") or name in ("cloud", "channel")) and not (t == 0 and up):
                 fault = {"t": t, "process": name, "event": "join" if up else "leave"}
-                faults.append(fault)
-                node.publish(keys.metrics, "metrics", source="fault", **fault)  # -> /faults in the recording
-        if timing.lockstep:
+                self.faults.append(fault)
+                self.node.publish(self.keys.metrics, "metrics", source="fault", **fault)  # -> /faults in the recording
+
+    def _clock(self, t: int) -> tuple[int, list[bytes], tuple[bytes, bytes]]:
+        """The step's start ``t0`` and its encoded messages (the observations of step t depend
+        only on the state after step t-1: encoded before the step starts, so at t0 the world only
+        hands over bytes)."""
+        if self.timing.lockstep:
             t0 = time.time_ns()
-            batch, state = _encode_step(env, t, t0, parts)
-        else:
-            t0 = start_ns + int(t * timing.tpkt * 1e9)
-            lag = time.time_ns() - t0
-            if lag > 0.25 * timing.tpkt * 1e9:
-                # The previous step overran (or the start came late): run this step on a fresh
-                # clock rather than with deadlines already in the past. Counted, never hidden.
-                clock_slips.append({"t": t, "lag_ms": round(lag / 1e6, 2)})
-                start_ns += lag
-                t0 += lag
-            # The observations of step t depend only on the state after step t-1: build and
-            # encode them before the step starts, so at t0 the world only hands over bytes.
-            batch, state = _encode_step(env, t, t0, parts)
-            sleep_until(t0)
+            return (t0, *_encode_step(self.env, t, t0, self.parts))
+        t0 = self.start_ns + int(t * self.timing.tpkt * 1e9)
+        lag = time.time_ns() - t0
+        if lag > 0.25 * self.timing.tpkt * 1e9:
+            # The previous step overran (or the start came late): run this step on a fresh
+            # clock rather than with deadlines already in the past. Counted, never hidden.
+            self.clock_slips.append({"t": t, "lag_ms": round(lag / 1e6, 2)})
+            self.start_ns += lag
+            t0 += lag
+        batch, msgs = _encode_step(self.env, t, t0, self.parts)
+        sleep_until(t0)
+        return t0, batch, msgs
+
+    def _publish(self, batch: list[bytes], msgs: tuple[bytes, bytes]) -> int:
         for k, data in enumerate(batch):  # the whole fan-out in one burst
-            node.publish_raw(keys.obs(k), data)
-        # After the observations (the edges' critical path): positions for the radio, goals for
-        # the task manager.
-        node.publish_raw(keys.state, state)
-        published_ns = time.time_ns()
-        intent_deadline = timing.deadline_ns(t0, "intent")
-        expected = {k for k in range(len(parts)) if f"edge/{k}" in node.alive()}
-        intents.begin(t, expected)
+            self.node.publish_raw(self.keys.obs(k), data)
+        # After the observations (the edges' critical path): the ground-truth state (for the radio
+        # and the recorder), then the task manager's goals (for the cloud: never positions).
+        goals, state = msgs
+        self.node.publish_raw(self.keys.state, state)
+        self.node.publish_raw(self.keys.goals, goals)
+        return time.time_ns()
+
+    def _live_edges(self) -> set[int]:
+        return {k for k in range(len(self.parts)) if f"edge/{k}" in self.node.alive()}
+
+    def _collect(self, t: int, t0: int) -> bool:
+        """Wait for the step's intents; True when every live edge answered before the deadline."""
+        intents = self.intents
+        intent_deadline = self.timing.deadline_ns(t0, "intent")
+        intents.begin(t, self._live_edges())
         while not intents.complete.is_set():
             wait = remaining_s(intent_deadline)
             if wait == 0.0:
                 break
             intents.complete.wait(min(wait, 0.05))
-            if _quit_requested(node):
-                quit_requested = True
+            if _quit_requested(self.node):
+                self.quit_requested = True
                 break
             # An edge that left (or came back) changes whom the step waits for.
-            intents.expect({k for k in range(len(parts)) if f"edge/{k}" in node.alive()})
-        if quit_requested:
-            break
-        complete = intents.complete.is_set()
-        got, actions, connected, intent_ns, compute, dl_missed, ul_missed, late = intents.close()
+            intents.expect(self._live_edges())
+        return intents.complete.is_set()
+
+    def _apply(self, t: int, t0: int, complete: bool, published_ns: int) -> None:
+        env, parts = self.env, self.parts
+        got, actions, connected, intent_ns, compute, dl_missed, ul_missed, late = self.intents.close()
         # The step's inputs are complete when the last intent arrived (not when this thread got
         # round to noticing); at a deadline, when the deadline passed.
         done_ns = max(intent_ns) if complete and intent_ns else time.time_ns()
         lost = [k for k in range(len(parts)) if k not in got]
         missing = int(sum(len(parts[k]) for k in lost))
-        missing_intents += missing
+        self.missing_intents += missing
         info = env.step(actions)
         busy = (done_ns - t0) / 1e9
-        step_s.append(busy)
-        overhead_s.append(max(0.0, busy - compute - (2 * timing.air_s if connected.any() else 0.0)))
-        if missing or dl_missed or ul_missed or late or (clock_slips and clock_slips[-1]["t"] == t):
-            miss_steps += 1
+        self.step_s.append(busy)
+        self.overhead_s.append(max(0.0, busy - compute - (2 * self.timing.air_s if connected.any() else 0.0)))
+        if missing or dl_missed or ul_missed or late or (self.clock_slips and self.clock_slips[-1]["t"] == t):
+            self.miss_steps += 1
         rec = StepRecord(info.t, info, env.pos.copy(), env.goals.copy(), env.episode.completed,
                          _LinkView(connected, {"connected": int(connected.sum())}), {"step": busy})
-        metrics.add(rec)
-        node.publish(keys.metrics, "metrics", t=t, source="world", tnct=int(env.episode.completed),
-                     completed=int(info.completed.sum()), connected=np.flatnonzero(connected).astype(np.int64),
-                     pos=env.pos, goals=env.goals, missing_intents=missing, step_s=busy,
-                     events=info.events, wait=info.wait, actions=info.actions,
-                     completed_ids=np.flatnonzero(info.completed).astype(np.int64),
-                     publish_ms=(published_ns - t0) / 1e6,
-                     first_intent_ms=(min(intent_ns) - t0) / 1e6 if intent_ns else -1.0,
-                     last_intent_ms=(max(intent_ns) - t0) / 1e6 if intent_ns else -1.0)
-    summary = metrics.summary(env, wall_s=(time.time_ns() - start_ns) / 1e9)
-    summary["world"] = {"missing_intents": missing_intents, "late_intents": intents.late_total,
-                        "intents_on_time": intents.on_time_total, "step_s": step_s,
-                        "overhead_s": overhead_s, "miss_steps": miss_steps, "faults": faults,
-                        "bad_messages": node.bad_messages, "handler_errors": node.handler_errors,
-                        "last_error": node.last_error, "stopped": quit_requested,
-                        "clock_slips": clock_slips}
-    summary["series"] = metrics.series
-    node.publish(keys.metrics, "metrics", t=env.t, source="world", final=True, summary=summary)
-    return summary
+        self.metrics.add(rec)
+        self.node.publish(self.keys.metrics, "metrics", t=t, source="world", tnct=int(env.episode.completed),
+                          completed=int(info.completed.sum()), connected=np.flatnonzero(connected).astype(np.int64),
+                          pos=env.pos, goals=env.goals, missing_intents=missing, step_s=busy,
+                          events=info.events, wait=info.wait, actions=info.actions,
+                          completed_ids=np.flatnonzero(info.completed).astype(np.int64),
+                          publish_ms=(published_ns - t0) / 1e6,
+                          first_intent_ms=(min(intent_ns) - t0) / 1e6 if intent_ns else -1.0,
+                          last_intent_ms=(max(intent_ns) - t0) / 1e6 if intent_ns else -1.0)
+
+    def _finish(self) -> dict:
+        env, intents, node = self.env, self.intents, self.node
+        summary = self.metrics.summary(env, wall_s=(time.time_ns() - self.start_ns) / 1e9)
+        summary["world"] = {"missing_intents": self.missing_intents, "late_intents": intents.late_total,
+                            "intents_on_time": intents.on_time_total, "step_s": self.step_s,
+                            "overhead_s": self.overhead_s, "miss_steps": self.miss_steps, "faults": self.faults,
+                            "bad_messages": node.bad_messages, "handler_errors": node.handler_errors,
+                            "last_error": node.last_error, "stopped": self.quit_requested,
+                            "clock_slips": self.clock_slips}
+        summary["series"] = self.metrics.series
+        node.publish(self.keys.metrics, "metrics", t=env.t, source="world", final=True, summary=summary)
+        return summary
 
 
-def _encode_step(env, t: int, t0: int, parts) -> tuple[list[bytes], bytes]:
+def _encode_step(env, t: int, t0: int, parts) -> tuple[list[bytes], tuple[bytes, bytes]]:
+    """Step t's observations (one message per edge process), the task manager's ``goals`` and the
+    ground-truth ``state``."""
     batch = schemas.encode_obs_batch(t, t0, env.observe(), parts)
+    goals = schemas.encode("goals", t=t, goals=env.goals)
     state = schemas.encode("state", t=t, t0=t0, pos=env.pos, goals=env.goals, completed=env.episode.completed,
                            done=False)
-    return batch, state
+    return batch, (goals, state)
 
 
 def _quit_requested(node: Node) -> bool:
