@@ -1,5 +1,5 @@
 """Bad input over REST: every invalid config is a 422 whose message names the field; unknown ids
-are 404; conflicts are 409; with a token, mutating endpoints need it. Real server, real SQLite."""
+are 404; conflicts are 409; with a token, every endpoint but /health needs it. Real server, real SQLite."""
 from __future__ import annotations
 
 
@@ -33,6 +33,20 @@ BAD_CONFIGS = [
     ({"map": "/etc/passwd"}, "map", "not a path"),
     ({"map": "maps/random-32-32-20.map"}, "map", "not a path"),
     ({"map": ""}, "map", None),
+    ({"map": "a" * 129}, "map", "at most 128"),
+    ({"map": "a" * 128}, "map", "not found"),  # the longest name is looked up (and not found), not a 500
+    ({"map": ".hidden"}, "map", "not a path"),
+    ({"map": "x\u00e9"}, "map", "not a path"),
+    ({"scen": "s" * 256}, "scen", "at most 128"),  # what schemathesis found: a 500 (ENAMETOOLONG)
+    ({"scen": "s" * 128}, "scen", "not found"),
+    ({"scen": "../../etc/passwd"}, "scen", "not a path"),
+    ({"scen": ".."}, "scen", "not a path"),
+    ({"scen": ""}, "scen", None),
+    ({"controller": "../x"}, "controller", None),
+    ({"scheduler": "x" * 65}, "scheduler", None),
+    ({"radio": {"k" * 100: 1}}, "radio", "at most 64"),
+    ({"radio": {"f0_ghz": [[[1]]]}}, "radio.f0_ghz", None),
+    ({"radio": {"f0_ghz": "x" * 100}}, "radio.f0_ghz", None),
     ({"map": "gen:random:100000x100000:0.2"}, "map", None),
     ({"map": "gen:random:1024x1024:0.2"}, "map", "limit"),
     ({"map": "gen:random:64x64:1.5"}, "map", "density"),
@@ -156,7 +170,7 @@ def test_sweep_cell_limit_message(client):
     assert r.json()["detail"] == "grid: 1040 cells exceed the limit of 1000"
 
 
-def test_token_required_for_mutations(tmp_path):
+def test_token_required_everywhere(tmp_path):
     with ServerProcess(tmp_path / "runs", max_parallel=0, token="s3cret") as srv, \
             httpx.Client(base_url=srv.url, timeout=30) as c:
         assert c.post("/experiments", json=OK).status_code == 401
@@ -164,7 +178,14 @@ def test_token_required_for_mutations(tmp_path):
         r = c.post("/experiments", json=OK, headers={"Authorization": "Bearer s3cret"})
         assert r.status_code == 201
         eid = r.json()["id"]
-        assert c.get(f"/experiments/{eid}").status_code == 200  # reads are open
+        # reads need it too (the fast read path included), and so does the live stream
+        assert c.get(f"/experiments/{eid}").status_code == 401
+        assert c.get(f"/experiments/{eid}", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert c.get(f"/experiments/{eid}", headers={"Authorization": "Bearer s3cret"}).status_code == 200
+        assert c.get("/experiments").status_code == 401
+        assert c.get(f"/experiments/{eid}/metrics").status_code == 401
+        assert c.get(f"/experiments/{eid}/stream").status_code == 401
+        assert c.get("/health").json() == {"ok": True, "schema_version": 1, "auth": True}
         assert c.post(f"/experiments/{eid}/stop").status_code == 401
         assert c.delete(f"/experiments/{eid}").status_code == 401
         assert c.post("/sweeps", json={"grid": {"seed": [0]}}).status_code == 401

@@ -22,6 +22,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .configs import ConfigValidator, FieldError
+from .routers import token_ok
 from .runner import Launcher
 from .settings import Settings
 from .store import Store
@@ -79,6 +80,14 @@ class State:
 _EXP_PATH = re.compile(r"^/experiments/([A-Za-z0-9_\-]{1,64})$")
 
 
+def _bearer_of(scope) -> str | None:
+    for k, v in scope.get("headers") or ():
+        if k == b"authorization":
+            scheme, _, cred = v.decode("latin-1").partition(" ")
+            return cred.strip() if scheme.lower() == "bearer" else None
+    return None
+
+
 class FastReads:
     """Pure-ASGI fast path for ``GET /experiments/{id}``, the endpoint clients and dashboards poll.
 
@@ -97,6 +106,9 @@ class FastReads:
                 from .routers.experiments import exp_json
 
                 cp = scope["app"].state.cp
+                if cp.settings.token and not token_ok(cp.settings.token, _bearer_of(scope)):
+                    await self.app(scope, receive, send)  # the route answers the 401
+                    return
                 eid = m.group(1)
                 row = cp.store.get_experiment_raw(eid)
                 if row is None:
@@ -118,7 +130,31 @@ def _field_from_loc(loc) -> str:
         kind, parts = parts[0], parts[1:]
         if not parts or (kind == "body" and parts[0].isdigit()):
             return "body" if kind == "body" else kind
+    if "[key]" in parts:  # a dict key that is itself the problem ("radio.<key>.[key]"): name the dict
+        parts = parts[:max(0, parts.index("[key]") - 1)]
+    parts = [p if len(p) <= 40 and p.isprintable() else f"{p[:24]!r}..." for p in parts]
     return ".".join(parts) or "body"
+
+
+def _validation_message(field: str, err: dict) -> str:
+    kind = err.get("type")
+    if kind == "json_invalid":
+        ctx = (err.get("ctx") or {}).get("error")
+        return f"malformed JSON{f' ({ctx})' if ctx else ''}"
+    if kind == "extra_forbidden":
+        return "unknown field"
+    if kind == "string_pattern_mismatch":
+        from .models import PATTERN_HINTS
+
+        hint = PATTERN_HINTS.get(field.split(".")[0])
+        if hint:
+            return hint
+    msg = " ".join(str(err.get("msg", "invalid")).split())[:300]
+    loc = [str(x) for x in err.get("loc", ())]
+    if "[key]" in loc and loc.index("[key]") >= 1:
+        key = loc[loc.index("[key]") - 1]
+        return f"key {key[:32]!r}{'...' if len(key) > 32 else ''}: {msg}"
+    return msg
 
 
 def error_body(field: str | None, message: str, errors: list[dict] | None = None) -> dict:
@@ -142,23 +178,18 @@ def create_app(settings: Settings | None = None, start_runner: bool = True) -> F
             cp.stop()
 
     app = FastAPI(title="CDC-MAPF control plane", version="1",
-                  description="Experiments, sweeps and live views of the CDC-MAPF emulator. Mutating endpoints "
-                              "need `Authorization: Bearer <token>` when the control plane has a token.",
+                  description="Experiments, sweeps and live views of the CDC-MAPF emulator. When the control plane "
+                              "has a token, every endpoint but `GET /health` needs "
+                              "`Authorization: Bearer <token>`.",
                   lifespan=lifespan)
     app.state.cp = cp
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
         items = []
-        for err in exc.errors():
+        for err in exc.errors()[:20]:
             field = _field_from_loc(err.get("loc", ()))
-            msg = err.get("msg", "invalid")
-            if err.get("type") == "json_invalid":
-                ctx = (err.get("ctx") or {}).get("error")
-                msg = f"malformed JSON{f' ({ctx})' if ctx else ''}"
-            elif err.get("type") == "extra_forbidden":
-                msg = "unknown field"
-            items.append({"field": field, "message": f"{field}: {msg}"})
+            items.append({"field": field, "message": f"{field}: {_validation_message(field, err)}"})
         first = items[0] if items else {"field": "body", "message": "body: invalid request"}
         return JSONResponse(error_body(first["field"], first["message"], items), status_code=422)
 
@@ -168,6 +199,10 @@ def create_app(settings: Settings | None = None, start_runner: bool = True) -> F
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException):
+        if exc.status_code == 400 and str(exc.detail).startswith("There was an error parsing the body"):
+            # FastAPI's answer to a body json cannot take apart (e.g. nested thousands deep)
+            msg = "body: cannot be parsed (malformed, or nested too deeply)"
+            return JSONResponse(error_body("body", msg), status_code=422)
         return JSONResponse({"detail": str(exc.detail), "field": None, "errors": []}, status_code=exc.status_code,
                             headers=getattr(exc, "headers", None))
 
@@ -176,6 +211,7 @@ def create_app(settings: Settings | None = None, start_runner: bool = True) -> F
     app.include_router(experiments.router)
     app.include_router(sweeps.router)
     app.include_router(live.router)
+    app.include_router(live.health_router)
 
     app.add_middleware(FastReads)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")

@@ -85,7 +85,10 @@ class MapCache:
                                f"plane's limit of {self.max_cells}")
         elif not is_map_name(spec):
             raise MapError(f"map {spec!r}: give a map name from the maps directory or a gen: spec, not a path")
-        g = resolve_map(spec, self.maps_dir, allow_paths=False)
+        try:
+            g = resolve_map(spec, self.maps_dir, allow_paths=False)
+        except OSError as e:  # e.g. a name too long for the file system, or a directory named x.map
+            raise MapError(f"map {spec[:64]!r}: cannot be read ({e.strerror or type(e).__name__})") from None
         if g.size > self.max_cells:
             raise MapError(f"map {spec!r}: {g.height}x{g.width} = {g.size} cells exceed this control plane's "
                            f"limit of {self.max_cells}")
@@ -102,8 +105,12 @@ def find_scen(name: str, maps_dir: str | None) -> Path:
     fname = name if name.endswith(".scen") else name + ".scen"
     for d in maps_search_path(maps_dir):
         p = d / fname
-        if p.is_file():
-            return p.resolve()
+        try:
+            if p.is_file():
+                return p.resolve()
+        except OSError as e:  # a name too long for the file system, a loop of links, ...
+            raise FieldError("scen", f"scen {name[:64]!r}: cannot be read ({e.strerror or type(e).__name__})") \
+                from None
     raise FieldError("scen", f"scen {name!r}: not found in the maps directories")
 
 
@@ -154,7 +161,9 @@ class ConfigValidator:
             path = find_scen(cfg.scen, self.settings.maps_dir)
             try:
                 read_scen(path, grid)
-            except MapError as e:
+            except (OSError, UnicodeDecodeError) as e:
+                raise FieldError("scen", f"scen {cfg.scen!r}: cannot be read ({type(e).__name__})") from None
+            except (MapError, ValueError) as e:
                 raise FieldError("scen", f"scen {cfg.scen!r}: {str(e).split(': ', 1)[-1]}") from None
         self._check_radio(cfg.radio, grid)
         out = cfg.to_dict()

@@ -9,39 +9,75 @@ exists, the agents fit on it, ...) is :mod:`services.control_plane.configs`.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
-from typing import Any, Literal, Optional
+from typing import Annotated, Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints, create_model, field_validator
 
 from services.runner.config import RunConfig
 
 # RunConfig fields the REST API does not take (server-side paths).
 SERVER_ONLY = ("maps_dir", "record")
-NAME_PATTERN = r"^[A-Za-z0-9_.\-]+$"
+# A file *name* (no directory part, no leading dot, so never "." / ".." / a hidden file). File names
+# get ".map" / ".scen" appended and must stay below the file system's 255-byte limit.
+NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$"
+NAME_MAX = 128
+# A map is a name from the maps directories or a generator spec (gen:random:32x32:0.2:seed=1).
+MAP_PATTERN = r"^(gen:[A-Za-z0-9_.:=\-]+|[A-Za-z0-9_][A-Za-z0-9_.\-]*)$"
+# Registry keys (controllers, schedulers) and radio parameter names.
+KEY_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$"
+# One-line hints for a value that does not match its pattern (the app's 422 handler uses them).
+PATTERN_HINTS = {
+    "map": "give a map name from the maps directory (letters, digits, _ . -) or a gen: spec, not a path",
+    "scen": "give a .scen file name from the maps directory (letters, digits, _ . -), not a path",
+    "controller": "a controller name (letters, digits, _ . -)",
+    "scheduler": "a scheduler name (letters, digits, _ . -)",
+    "radio": "a radio parameter name (letters, digits, _)",
+    "grid": "a config field name (letters, digits, _)",
+    "base": "a config field name (letters, digits, _)",
+}
+
+
+def _number(v: Any) -> bool:
+    return (isinstance(v, int) and -(2**53) <= v <= 2**53) or (isinstance(v, float) and math.isfinite(v))
+
+
+def _radio_value(v: Any) -> Any:
+    """A radio override is a scalar, or a (row, col) pair for the access point; RadioConfig checks the rest."""
+    ok = (v is None or _number(v) or (isinstance(v, str) and len(v) <= 64 and v.isprintable())
+          or (isinstance(v, list) and len(v) <= 2 and all(_number(x) and not isinstance(x, bool) for x in v)))
+    if not ok:
+        raise ValueError("must be a number, true/false, a name of at most 64 characters, a [row, col] pair or null")
+    return v
+
+
+RadioKey = Annotated[str, StringConstraints(min_length=1, max_length=64, pattern=r"^[a-z_][a-z0-9_]*$")]
+RadioValue = Annotated[Any, AfterValidator(_radio_value)]
+FieldKey = Annotated[str, StringConstraints(min_length=1, max_length=64, pattern=r"^[a-z_][a-z0-9_]*$")]
 
 MAX_SEED = 2**63 - 1
 
 # Static constraints per field (anything else gets its dataclass type and default).
 _CONSTRAINTS: dict[str, tuple[Any, dict]] = {
-    "map": (str, dict(min_length=1, max_length=256, description="a map name from the maps directory "
+    "map": (str, dict(min_length=1, max_length=NAME_MAX, pattern=MAP_PATTERN, description="a map name from the maps directory "
                                                                    "(e.g. random-32-32-20) or a gen: spec "
                                                                    "(e.g. gen:random:32x32:0.2:seed=1)")),
     "agents": (int, dict(ge=1, le=100_000, description="number of agents N (at most the map's usable free cells)")),
     "steps": (int, dict(ge=0, le=1_000_000, description="horizon H")),
     "seed": (int, dict(ge=0, le=MAX_SEED)),
-    "controller": (str, dict(min_length=1, max_length=64)),
+    "controller": (str, dict(min_length=1, max_length=64, pattern=KEY_PATTERN)),
     "mode": (Literal["batch", "service"], {}),
-    "scen": (Optional[str], dict(max_length=256, pattern=NAME_PATTERN,
+    "scen": (Optional[str], dict(min_length=1, max_length=NAME_MAX, pattern=NAME_PATTERN,
                                   description="a .scen file name in the maps directory")),
     "fov": (int, dict(ge=1, le=63)),
     "eps_stay": (float, dict(ge=0.0, le=1.0, allow_inf_nan=False)),
     "eps_side": (float, dict(ge=0.0, le=1.0, allow_inf_nan=False)),
     "eps_back": (float, dict(ge=0.0, le=1.0, allow_inf_nan=False)),
-    "scheduler": (str, dict(min_length=1, max_length=64)),
+    "scheduler": (str, dict(min_length=1, max_length=64, pattern=KEY_PATTERN)),
     "rch": (float, dict(ge=0.0, le=1.0, allow_inf_nan=False, description="channel ratio r_ch = K_o / N")),
     "channel": (Literal["fbl", "ideal"], {}),
-    "radio": (dict[str, Any], dict(max_length=64, description="radio parameter overrides by RadioConfig field name "
+    "radio": (dict[RadioKey, RadioValue], dict(max_length=64, description="radio parameter overrides by RadioConfig field name "
                                                              "(docs/radio.md), e.g. {\"f0_ghz\": 3.5, \"ap\": [16, 16]}")),
     "tau_ms": (float, dict(gt=0.0, le=60_000.0, allow_inf_nan=False)),
     "tpkt": (float, dict(gt=0.0, le=60.0, allow_inf_nan=False)),
@@ -118,16 +154,19 @@ class ExperimentList(BaseModel):
 
 class SweepIn(_Strict):
     name: Optional[str] = Field(default=None, max_length=200)
-    grid: dict[str, list[Any]] = Field(description="config field -> list of values; the cells are the cartesian "
+    grid: dict[FieldKey, Annotated[list[Any], Field(max_length=1000)]] = Field(max_length=32, description="config field -> list of values; the cells are the cartesian "
                                                    "product, e.g. {\"map\": [...], \"agents\": [16, 32], "
                                                    "\"rch\": [0, 0.5, 1], \"controller\": [...], \"seed\": [0, 1]}")
-    base: dict[str, Any] = Field(default_factory=dict, description="config fields shared by every cell")
+    base: dict[FieldKey, Any] = Field(default_factory=dict, max_length=64,
+                                      description="config fields shared by every cell")
 
     @field_validator("name")
     @classmethod
     def _no_nul(cls, v: Optional[str]) -> Optional[str]:
         if v is not None and "\x00" in v:  # the store keeps it as text, and PostgreSQL text cannot hold NUL
             raise ValueError("must not contain NUL characters")
+        if v is not None and any(ord(ch) < 32 or 0xD800 <= ord(ch) <= 0xDFFF or ord(ch) == 0x7F for ch in v):
+            raise ValueError("must not contain control characters or lone surrogates")
         return v
 
 

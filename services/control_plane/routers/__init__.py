@@ -17,15 +17,30 @@ def cp(request: Request):
     return request.app.state.cp
 
 
+def token_ok(token: str, given: str | None) -> bool:
+    """Constant-time comparison of a presented Bearer token with the configured one."""
+    return given is not None and hmac.compare_digest(given.encode("utf-8", "surrogateescape"),
+                                                     token.encode("utf-8", "surrogateescape"))
+
+
 def require_token(request: Request, creds: Optional[HTTPAuthorizationCredentials] = Depends(_bearer)) -> None:
-    """Every mutating endpoint depends on this: with a token configured, a matching Bearer token is required."""
+    """Every router depends on this (reads, the live stream and the dashboard's lookups included;
+    only ``GET /health`` does not): with a token configured, a matching Bearer token is required."""
     token = request.app.state.cp.settings.token
     if not token:
         return
-    given = creds.credentials if creds is not None else ""
-    if not hmac.compare_digest(given.encode(), token.encode()):
+    if not token_ok(token, creds.credentials if creds is not None else None):
         raise HTTPException(401, "missing or wrong API token (Authorization: Bearer <token>)",
                             headers={"WWW-Authenticate": "Bearer"})
+
+
+def authorized(request: Request) -> bool:
+    """Whether this request may see more than liveness (no token configured, or the right one)."""
+    token = request.app.state.cp.settings.token
+    if not token:
+        return True
+    scheme, _, cred = request.headers.get("authorization", "").partition(" ")
+    return scheme.lower() == "bearer" and token_ok(token, cred.strip())
 
 
 def not_found(kind: str, ident: str) -> HTTPException:

@@ -13,7 +13,15 @@ from ..models import ExperimentConfig, ExperimentList, ExperimentOut, Status, St
 from ..store import TERMINAL
 from . import ERR, R401, R404, R422, cp, dumps, not_found, require_token
 
-router = APIRouter(prefix="/experiments", tags=["experiments"])
+router = APIRouter(prefix="/experiments", tags=["experiments"], dependencies=[Depends(require_token)],
+                   responses=R401)
+
+# OpenAPI links from a new experiment to what can be done with it (clients and stateful fuzzers follow them).
+_EID = {"eid": "$response.body#/id"}
+EXPERIMENT_LINKS = {name: {"operationId": op, "parameters": _EID} for name, op in (
+    ("GetExperiment", "get_experiment"), ("GetMetrics", "get_metrics"), ("GetState", "get_state"),
+    ("GetMap", "get_map"), ("GetRecording", "get_recording"), ("GetPlot", "get_plot"),
+    ("StopExperiment", "stop_experiment"), ("DeleteExperiment", "delete_experiment"))}
 
 _FIELDS = ("id", "status", "sweep_id", "cell", "created_at", "started_at", "finished_at", "updated_at", "tnct",
            "error", "pid")
@@ -46,8 +54,9 @@ def _json(text: str, status: int = 200, headers: dict | None = None) -> Response
     return Response(text, status_code=status, media_type="application/json", headers=headers)
 
 
-@router.post("", status_code=201, response_model=ExperimentOut, dependencies=[Depends(require_token)],
-             responses={**R422, **R401}, summary="Submit an experiment (it starts in the background)")
+@router.post("", status_code=201, response_model=ExperimentOut, operation_id="submit_experiment",
+             responses={**R422, 201: {"links": EXPERIMENT_LINKS}},
+             summary="Submit an experiment (it starts in the background)")
 def submit(body: ExperimentConfig, request: Request):  # type: ignore[valid-type]
     c = cp(request)
     cfg = c.validator.experiment(body.model_dump())
@@ -56,7 +65,7 @@ def submit(body: ExperimentConfig, request: Request):  # type: ignore[valid-type
     return _json(exp_json(c.store.get_experiment_raw(eid)), 201, {"Location": f"/experiments/{eid}"})
 
 
-@router.get("", response_model=ExperimentList, responses=R422, summary="List experiments (newest first)")
+@router.get("", response_model=ExperimentList, responses=R422, operation_id="list_experiments", summary="List experiments (newest first)")
 def list_experiments(request: Request, status: Optional[Status] = None,
                      sweep_id: Optional[str] = Query(None, max_length=64),
                      limit: int = Query(50, ge=1, le=1000), offset: int = Query(0, ge=0, le=10**9)):
@@ -64,7 +73,7 @@ def list_experiments(request: Request, status: Optional[Status] = None,
     return {"items": [exp_dict(d) for d in items], "total": total, "limit": limit, "offset": offset}
 
 
-@router.get("/{eid}", response_model=ExperimentOut, responses=R404, summary="One experiment: status, progress, config")
+@router.get("/{eid}", response_model=ExperimentOut, responses=R404, operation_id="get_experiment", summary="One experiment: status, progress, config")
 async def get_experiment(eid: str, request: Request):
     # The hot path (polled by dashboards and clients): one primary-key read, no thread hop.
     row = request.app.state.cp.store.get_experiment_raw(eid)
@@ -86,7 +95,7 @@ def partial_summary(exp: dict, series: list[dict]) -> dict:
             "mode": cfg.get("mode"), "events": None, "packets": packets, "config": cfg}
 
 
-@router.get("/{eid}/metrics", responses=R404,
+@router.get("/{eid}/metrics", responses=R404, operation_id="get_metrics",
             summary="The run summary (as `cdc run --json` prints it) plus the per-step time series")
 def metrics(eid: str, request: Request, after_t: int = Query(-1, ge=-1, le=10**9,
                                                              description="only series rows with t > after_t")):
@@ -115,8 +124,8 @@ def finite(obj):
     return obj
 
 
-@router.post("/{eid}/stop", response_model=StopOut, dependencies=[Depends(require_token)],
-             responses={**R404, 409: ERR, **R401, 202: {"model": StopOut}},
+@router.post("/{eid}/stop", response_model=StopOut, operation_id="stop_experiment",
+             responses={**R404, 409: ERR, 202: {"model": StopOut}},
              summary="Stop a queued or running experiment (409 if it has finished)")
 def stop(eid: str, request: Request):
     c = cp(request)
@@ -132,7 +141,7 @@ def stop(eid: str, request: Request):
                                                                     "and ends 'stopped'"}, status_code=202)
 
 
-@router.delete("/{eid}", status_code=204, dependencies=[Depends(require_token)], responses={**R404, 409: ERR, **R401},
+@router.delete("/{eid}", status_code=204, operation_id="delete_experiment", responses={**R404, 409: ERR},
                summary="Delete an experiment and its files (not while it runs)")
 def delete(eid: str, request: Request):
     c = cp(request)
@@ -151,7 +160,7 @@ def _remove_run_dir(data_dir, eid: str) -> None:
         shutil.rmtree(d, ignore_errors=True)
 
 
-@router.get("/{eid}/recording", responses={**R404, 200: {"content": {"application/octet-stream": {}}}},
+@router.get("/{eid}/recording", operation_id="get_recording", responses={**R404, 200: {"content": {"application/octet-stream": {}}}},
             response_class=FileResponse, summary="The run's MCAP recording")
 def recording(eid: str, request: Request):
     c = cp(request)
@@ -177,7 +186,7 @@ def recording(eid: str, request: Request):
                                       "Content-Disposition": f'attachment; filename="{eid}.mcap"'})
 
 
-@router.get("/{eid}/plot.png", responses={**R404, 200: {"content": {"image/png": {}}}}, response_class=Response,
+@router.get("/{eid}/plot.png", operation_id="get_plot", responses={**R404, 200: {"content": {"image/png": {}}}}, response_class=Response,
             summary="TNCT over time (and packets per step when a channel is modelled)")
 async def plot(eid: str, request: Request):
     c = cp(request)

@@ -5,16 +5,19 @@ from __future__ import annotations
 import asyncio
 import json
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Depends, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, StreamingResponse
 
 from services.mapf.maps import maps_search_path
 
 from ..store import TERMINAL
-from . import R404, cp, dumps, not_found
+from . import R401, R404, authorized, cp, dumps, not_found, require_token
 
-router = APIRouter(tags=["live"])
+router = APIRouter(tags=["live"], dependencies=[Depends(require_token)], responses=R401)
+# Liveness only: the one endpoint open without the token (what it tells an anonymous caller is
+# that the server is up, its schema version and whether it wants a token).
+health_router = APIRouter(tags=["live"])
 
 
 def map_payload(grid) -> dict:
@@ -27,7 +30,7 @@ def _sse(event: str, data: str, ident: int | None = None) -> str:
     return f"{head}event: {event}\ndata: {data}\n\n"
 
 
-@router.get("/experiments/{eid}/map", responses=R404, summary="The experiment's map: rows of '.' (free) and '@'")
+@router.get("/experiments/{eid}/map", responses=R404, operation_id="get_map", summary="The experiment's map: rows of '.' (free) and '@'")
 def experiment_map(eid: str, request: Request):
     c = cp(request)
     exp = c.store.get_experiment(eid)
@@ -36,7 +39,7 @@ def experiment_map(eid: str, request: Request):
     return JSONResponse(map_payload(c.validator.maps.get(exp["config"]["map"])))
 
 
-@router.get("/experiments/{eid}/state", responses=R404,
+@router.get("/experiments/{eid}/state", responses=R404, operation_id="get_state",
             summary="The latest live frame: t, positions and goals as [row, col], connected agent ids, counters")
 def state(eid: str, request: Request):
     c = cp(request)
@@ -49,7 +52,7 @@ def state(eid: str, request: Request):
                          "frame": frame})
 
 
-@router.get("/experiments/{eid}/stream", responses={**R404, 200: {"content": {"text/event-stream": {}}}},
+@router.get("/experiments/{eid}/stream", operation_id="stream_experiment", responses={**R404, 200: {"content": {"text/event-stream": {}}}},
             response_class=StreamingResponse,
             summary="Server-sent events: 'init' (map, config), 'state' per new step, 'end' when finished")
 async def stream(eid: str, request: Request,
@@ -99,7 +102,7 @@ async def stream(eid: str, request: Request,
                              headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 
-@router.get("/maps", summary="Map names available in the maps directories")
+@router.get("/maps", operation_id="list_maps", summary="Map names available in the maps directories")
 def maps(request: Request):
     c = cp(request)
     names: set[str] = set()
@@ -112,7 +115,7 @@ def maps(request: Request):
                                                   "gen:empty:HxW"]}
 
 
-@router.get("/controllers", summary="Controllers this installation offers")
+@router.get("/controllers", operation_id="list_controllers", summary="Controllers this installation offers")
 def controllers():
     from services.runner.controllers import CONTROLLERS
 
@@ -123,8 +126,11 @@ def controllers():
             "modes": ["batch", "service"] if service_mode_available() else ["batch"]}
 
 
-@router.get("/health", summary="Liveness, store schema version and what is running")
+@health_router.get("/health", operation_id="health",
+                   summary="Liveness, store schema version; with the token (or none configured) also what runs")
 def health(request: Request):
     c = cp(request)
-    return {"ok": True, "schema_version": c.store.version(), "running": c.launcher.running(),
-            "max_parallel": c.settings.max_parallel, "auth": bool(c.settings.token)}
+    out = {"ok": True, "schema_version": c.store.version(), "auth": bool(c.settings.token)}
+    if authorized(request):
+        out.update(running=c.launcher.running(), max_parallel=c.settings.max_parallel)
+    return out

@@ -16,7 +16,11 @@ from ..store import TERMINAL
 from . import ERR, R401, R404, R422, cp, not_found, require_token
 from .experiments import _remove_run_dir, finite
 
-router = APIRouter(prefix="/sweeps", tags=["sweeps"])
+router = APIRouter(prefix="/sweeps", tags=["sweeps"], dependencies=[Depends(require_token)], responses=R401)
+_SID = {"sid": "$response.body#/id"}
+SWEEP_LINKS = {name: {"operationId": op, "parameters": _SID} for name, op in (
+    ("GetSweep", "get_sweep"), ("GetSweepPlot", "get_sweep_plot"), ("StopSweep", "stop_sweep"),
+    ("DeleteSweep", "delete_sweep"))}
 # Config values every cell reports (the plot's x axis, lines and panels), grid axes or not.
 PARAMS = ("map", "agents", "controller", "rch", "mode", "steps")
 
@@ -74,8 +78,8 @@ def aggregate(sweep: dict, rows: list[dict]) -> dict:
             "spec": sweep["spec"], "cells": cells}
 
 
-@router.post("", status_code=201, response_model=SweepOut, dependencies=[Depends(require_token)],
-             responses={**R422, **R401}, summary="Submit a sweep: the grid's cartesian product, run through the queue")
+@router.post("", status_code=201, response_model=SweepOut, operation_id="submit_sweep",
+             responses={**R422, 201: {"links": SWEEP_LINKS}}, summary="Submit a sweep: the grid's cartesian product, run through the queue")
 def submit(body: SweepIn, request: Request):
     c = cp(request)
     axes, cells = c.validator.sweep(body.grid, body.base)
@@ -85,7 +89,7 @@ def submit(body: SweepIn, request: Request):
                         headers={"Location": f"/sweeps/{sid}"})
 
 
-@router.get("", response_model=SweepList, responses=R422, summary="List sweeps (newest first)")
+@router.get("", response_model=SweepList, responses=R422, operation_id="list_sweeps", summary="List sweeps (newest first)")
 def list_sweeps(request: Request, limit: int = Query(50, ge=1, le=1000), offset: int = Query(0, ge=0, le=10**9)):
     store = cp(request).store
     items, total = store.list_sweeps(limit, offset)
@@ -93,7 +97,7 @@ def list_sweeps(request: Request, limit: int = Query(50, ge=1, le=1000), offset:
             "offset": offset}
 
 
-@router.get("/{sid}", response_model=SweepOut, responses=R404,
+@router.get("/{sid}", response_model=SweepOut, responses=R404, operation_id="get_sweep",
             summary="A sweep with the mean and 95% interval of TNCT per cell")
 def get_sweep(sid: str, request: Request):
     store = cp(request).store
@@ -103,7 +107,7 @@ def get_sweep(sid: str, request: Request):
     return JSONResponse(finite(aggregate(s, store.sweep_cells(sid))))
 
 
-@router.get("/{sid}/plot.png", responses={**R404, 200: {"content": {"image/png": {}}}}, response_class=Response,
+@router.get("/{sid}/plot.png", operation_id="get_sweep_plot", responses={**R404, 200: {"content": {"image/png": {}}}}, response_class=Response,
             summary="TNCT versus r_ch per controller (one panel per map / N)")
 async def plot(sid: str, request: Request):
     store = cp(request).store
@@ -117,7 +121,7 @@ async def plot(sid: str, request: Request):
     return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
 
-@router.post("/{sid}/stop", dependencies=[Depends(require_token)], responses={**R404, 409: ERR, **R401},
+@router.post("/{sid}/stop", operation_id="stop_sweep", responses={**R404, 409: ERR},
              summary="Stop every queued or running experiment of the sweep")
 def stop(sid: str, request: Request):
     c = cp(request)
@@ -133,7 +137,7 @@ def stop(sid: str, request: Request):
     return JSONResponse({"id": sid, "stopping": len(live)}, status_code=202)
 
 
-@router.delete("/{sid}", status_code=204, dependencies=[Depends(require_token)], responses={**R404, 409: ERR, **R401},
+@router.delete("/{sid}", status_code=204, operation_id="delete_sweep", responses={**R404, 409: ERR},
                summary="Delete a sweep and its experiments (not while one runs)")
 def delete(sid: str, request: Request):
     c = cp(request)
