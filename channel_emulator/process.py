@@ -19,7 +19,6 @@ from services.bus.timing import StepTiming, remaining_s, sleep_until
 from services.mapf.grid import Grid
 
 
-
 def _idle(node: Node) -> dict:
     """A controller without communication: nothing goes on the air; wait for quit."""
     node.subscribe(node.keys.control)
@@ -31,152 +30,180 @@ def _idle(node: Node) -> dict:
 
 
 def run_channel(node: Node, cfg, grid: Grid, timing: StepTiming, has_cloud: bool, hidden_dim: int = 0) -> dict:
-    keys = node.keys
     if not has_cloud:
         return _idle(node)
-    from .core import ChannelCore
+    return ChannelLoop(node, cfg, grid, timing, hidden_dim).run()
 
-    core = ChannelCore(grid, cfg, hidden_dim=hidden_dim)
-    parts = edge_partition(cfg.agents, cfg.edge_processes)
-    edge_of = np.zeros(cfg.agents, np.int64)
-    for k, r in enumerate(parts):
-        edge_of[r.start:r.stop] = k
-    node.subscribe(keys.state)
-    node.subscribe(keys.ulb_all)
-    node.subscribe(keys.dltx)
-    node.subscribe(keys.control)
-    node.watch_alive()
-    node.declare(keys.grants, keys.ulrx, keys.metrics, *(keys.dl(k) for k in range(len(parts))))
-    node.announce("channel")
-    buffered: dict[tuple[str, int], list] = {}
-    stats = {"steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0, "cloud_late_steps": 0,
-             "late_steps": [], "exchanges": {"attempted": 0, "delivered": 0, "lost_fbl": 0, "lost_deadline": 0}}
-    last_t = [-1]
 
-    def take(kind: str, t: int | None):
+class ChannelLoop:
+    """The channel's step as a state machine on its main thread: ``state`` (the step's positions:
+    UL grants out) -> ``uplink`` (UL batches until every live granted edge sent or the UL
+    deadline; FBL draws) -> ``cloud`` (delivered UL to the cloud, its DL batch until the cloud
+    deadline) -> ``downlink`` (DL FBL draws, DL batches to the edges, the step's counts). Messages
+    for a later step wait in a buffer; those for a step already closed are dropped."""
+
+    def __init__(self, node: Node, cfg, grid: Grid, timing: StepTiming, hidden_dim: int = 0):
+        from .core import ChannelCore
+
+        self.node, self.keys, self.cfg, self.timing = node, node.keys, cfg, timing
+        self.core = ChannelCore(grid, cfg, hidden_dim=hidden_dim)
+        parts = edge_partition(cfg.agents, cfg.edge_processes)
+        self.edge_of = np.zeros(cfg.agents, np.int64)
+        for k, r in enumerate(parts):
+            self.edge_of[r.start:r.stop] = k
+        keys = self.keys
+        for key in (keys.state, keys.ulb_all, keys.dltx, keys.control):
+            node.subscribe(key)
+        node.watch_alive()
+        node.declare(keys.grants, keys.ulrx, keys.metrics, *(keys.dl(k) for k in range(len(parts))))
+        node.announce("channel")
+        self.buffered: dict[tuple[str, int], list] = {}
+        self.last_t = -1
+        self.stats = {"steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0,
+                      "cloud_late_steps": 0, "late_steps": [],
+                      "exchanges": {"attempted": 0, "delivered": 0, "lost_fbl": 0, "lost_deadline": 0}}
+
+    def run(self) -> dict:
+        try:
+            while True:
+                t, t0, want = self._state()
+                delivered, answer = self._uplink(t, t0, want)
+                dl = self._cloud(t, t0, delivered, answer)
+                self._downlink(t, want, dl)
+        except _Quit:
+            pass
+        self.stats.update(self.core.link_totals())
+        self.stats["bad_messages"] = self.node.bad_messages
+        return self.stats
+
+    # ------------------------------------------------------------------ inbox
+    def _take(self, kind: str, t: int | None):
+        """The buffered message of ``kind`` for step ``t`` (None: the earliest step not yet run)."""
         if t is None:
-            ts = sorted(mt for (k, mt) in buffered if k == kind and mt > last_t[0])
-            return buffered.pop((kind, ts[0]))[0] if ts else None
-        lst = buffered.get((kind, t))
+            ts = sorted(mt for (k, mt) in self.buffered if k == kind and mt > self.last_t)
+            return self.buffered.pop((kind, ts[0]))[0] if ts else None
+        lst = self.buffered.get((kind, t))
         if lst:
             item = lst.pop(0)
             if not lst:
-                del buffered[(kind, t)]
+                del self.buffered[(kind, t)]
             return item
         return None
 
-    def pump(timeout: float) -> bool:
-        """Move one inbox item into the buffer; False on quit."""
-        item = node.get(timeout)
+    def _pump(self, timeout: float) -> None:
+        """Move one inbox item into the buffer; raises :class:`_Quit` on quit."""
+        item = self.node.get(timeout)
         if item is None:
-            return True
+            return
         kind, msg, recv_ns, _ = item
         if kind == "control":
-            return msg["cmd"] != "quit"
+            if msg["cmd"] == "quit":
+                raise _Quit
+            return
         mt = int(msg.get("t", -1))
-        if mt >= last_t[0]:
-            buffered.setdefault((kind, mt), []).append((msg, recv_ns))
-        return True
+        if mt >= self.last_t:
+            self.buffered.setdefault((kind, mt), []).append((msg, recv_ns))
 
-    try:
+    # ------------------------------------------------------------------ stages
+    def _state(self) -> tuple[int, int, set[int]]:
+        """Wait for the next step's ``state``; send its UL grants. Returns t, t0 and the edges
+        whose agents were granted."""
+        item = self._take("state", None)
+        while item is None:
+            self._pump(0.05)
+            item = self._take("state", None)
+        st, _ = item
+        t, t0 = int(st["t"]), int(st["t0"])
+        self.last_t = t
+        for key in [k for k in self.buffered if k[1] < t]:
+            del self.buffered[key]
+        ul_ids, ul_rbs = self.core.begin(t, np.asarray(st["pos"], np.int64))
+        self.node.publish(self.keys.grants, "grants", t=t, ul_ids=ul_ids, ul_rbs=ul_rbs)
+        return t, t0, {int(k) for k in np.unique(self.edge_of[ul_ids])}
+
+    def _uplink(self, t: int, t0: int, want: set[int]):
+        """Collect the UL batches of step t (each packet arrives ``air_s`` after it was handed
+        over; after the UL deadline it is lost to the deadline), then the FBL draws."""
+        ul_deadline = self.timing.deadline_ns(t0, "ul")
+        packets: dict[int, bytes] = {}
+        late: set[int] = set()
+        got: set[int] = set()
+        last_arrival = 0
         while True:
-            item = take("state", None)
-            while item is None:
-                if not pump(0.05):
-                    raise _Quit
-                item = take("state", None)
-            st, _ = item
-            t = int(st["t"])
-            t0 = int(st["t0"])
-            last_t[0] = t
-            for key in [k for k in buffered if k[1] < t]:
-                del buffered[key]
-            ul_ids, ul_rbs = core.begin(t, np.asarray(st["pos"], np.int64))
-            node.publish(keys.grants, "grants", t=t, ul_ids=ul_ids, ul_rbs=ul_rbs)
-            if not has_cloud:
-                stats["steps"] += 1
+            item = self._take("ulb", t)
+            if item is not None:
+                msg, recv_ns = item
+                e = int(msg["edge"])
+                got.add(e)
+                self.stats["ul_latency_s"].append((recv_ns - int(msg.get("sent_ns", recv_ns))) / 1e9)
+                arrive = recv_ns + int(self.timing.air_s * 1e9)
+                last_arrival = max(last_arrival, arrive)
+                for a, b in msg["packets"].items():
+                    a = int(a)
+                    if 0 <= a < self.cfg.agents and self.edge_of[a] == e:
+                        packets[a] = b
+                        if ul_deadline is not None and arrive > ul_deadline:
+                            late.add(a)
                 continue
-            want = {int(k) for k in np.unique(edge_of[ul_ids])}
-            ul_deadline = timing.deadline_ns(t0, "ul")
-            packets: dict[int, bytes] = {}
-            late: set[int] = set()
-            got: set[int] = set()
-            last_arrival = 0
-            while True:
-                item = take("ulb", t)
-                if item is not None:
-                    msg, recv_ns = item
-                    e = int(msg["edge"])
-                    got.add(e)
-                    stats["ul_latency_s"].append((recv_ns - int(msg.get("sent_ns", recv_ns))) / 1e9)
-                    arrive = recv_ns + int(timing.air_s * 1e9)
-                    last_arrival = max(last_arrival, arrive)
-                    for a, b in msg["packets"].items():
-                        a = int(a)
-                        if 0 <= a < cfg.agents and edge_of[a] == e:
-                            packets[a] = b
-                            if ul_deadline is not None and arrive > ul_deadline:
-                                late.add(a)
-                    continue
-                alive = {k for k in want if f"edge/{k}" in node.alive()}
-                if alive <= got:
-                    break
-                wait = remaining_s(ul_deadline)
-                if wait == 0.0:
-                    break
-                if not pump(min(wait, 0.05)):
-                    raise _Quit
-            if not timing.lockstep and last_arrival:
-                sleep_until(min(last_arrival, ul_deadline))
-            delivered, answer = core.uplink(t, packets, late)
-            if late:
-                stats["ul_late_steps"] += 1
-            cloud_alive = "cloud" in node.alive()
-            dl_packets = None
-            sent = time.time_ns()
-            if cloud_alive:
-                node.publish(keys.ulrx, "ulrx", t=t, packets=delivered, answer=answer, sent_ns=sent)
-                cloud_deadline = timing.deadline_ns(t0, "cloud")
-                while True:
-                    item = take("dltx", t)
-                    if item is not None:
-                        msg, recv_ns = item
-                        stats["cloud_latency_s"].append((recv_ns - sent) / 1e9)
-                        if cloud_deadline is None or recv_ns <= cloud_deadline:
-                            dl_packets = {int(a): b for a, b in msg["packets"].items()}
-                        break
-                    if "cloud" not in node.alive():
-                        break
-                    wait = remaining_s(cloud_deadline)
-                    if wait == 0.0:
-                        break
-                    if not pump(min(wait, 0.05)):
-                        raise _Quit
-                if dl_packets is None and len(answer):
-                    stats["cloud_late_steps"] += 1
-            out = core.downlink(t, dl_packets)
-            if not timing.lockstep:
-                time.sleep(timing.air_s)
-            per_edge: dict[int, dict] = {k: {} for k in want}
-            for a, b in out.items():
-                per_edge.setdefault(int(edge_of[a]), {})[a] = b
-            now = time.time_ns()
-            for k, pk in per_edge.items():
-                node.publish(keys.dl(k), "dl", t=t, packets=pk, sent_ns=now, deliver_ns=now)
-            counts = core.step_counts()
-            for k2 in stats["exchanges"]:
-                stats["exchanges"][k2] += counts["exchanges"].get(k2, 0)
-            if counts["exchanges"]["lost_deadline"]:
-                stats["late_steps"].append(t)
-            g, o = core.step_record()
-            node.publish(keys.metrics, "metrics", t=t, source="channel", grants=g, outcomes=o,
-                         counts=counts["exchanges"])
-            stats["steps"] += 1
-    except _Quit:
-        pass
-    stats.update(core.link_totals())
-    stats["bad_messages"] = node.bad_messages
-    return stats
+            alive = {k for k in want if f"edge/{k}" in self.node.alive()}
+            if alive <= got:
+                break
+            wait = remaining_s(ul_deadline)
+            if wait == 0.0:
+                break
+            self._pump(min(wait, 0.05))
+        if not self.timing.lockstep and last_arrival:
+            sleep_until(min(last_arrival, ul_deadline))
+        if late:
+            self.stats["ul_late_steps"] += 1
+        return self.core.uplink(t, packets, late)
+
+    def _cloud(self, t: int, t0: int, delivered: dict, answer) -> dict | None:
+        """Delivered UL to the cloud; its DL batch if it comes before the cloud deadline."""
+        if "cloud" not in self.node.alive():
+            return None
+        sent = time.time_ns()
+        self.node.publish(self.keys.ulrx, "ulrx", t=t, packets=delivered, answer=answer, sent_ns=sent)
+        cloud_deadline = self.timing.deadline_ns(t0, "cloud")
+        dl_packets = None
+        while True:
+            item = self._take("dltx", t)
+            if item is not None:
+                msg, recv_ns = item
+                self.stats["cloud_latency_s"].append((recv_ns - sent) / 1e9)
+                if cloud_deadline is None or recv_ns <= cloud_deadline:
+                    dl_packets = {int(a): b for a, b in msg["packets"].items()}
+                break
+            if "cloud" not in self.node.alive():
+                break
+            wait = remaining_s(cloud_deadline)
+            if wait == 0.0:
+                break
+            self._pump(min(wait, 0.05))
+        if dl_packets is None and len(answer):
+            self.stats["cloud_late_steps"] += 1
+        return dl_packets
+
+    def _downlink(self, t: int, want: set[int], dl_packets: dict | None) -> None:
+        """DL FBL draws, one DL batch per granted edge, the step's counts and record."""
+        out = self.core.downlink(t, dl_packets)
+        if not self.timing.lockstep:
+            time.sleep(self.timing.air_s)
+        per_edge: dict[int, dict] = {k: {} for k in want}
+        for a, b in out.items():
+            per_edge.setdefault(int(self.edge_of[a]), {})[a] = b
+        now = time.time_ns()
+        for k, pk in per_edge.items():
+            self.node.publish(self.keys.dl(k), "dl", t=t, packets=pk, sent_ns=now, deliver_ns=now)
+        counts = self.core.step_counts()
+        for k2 in self.stats["exchanges"]:
+            self.stats["exchanges"][k2] += counts["exchanges"].get(k2, 0)
+        if counts["exchanges"]["lost_deadline"]:
+            self.stats["late_steps"].append(t)
+        g, o = self.core.step_record()
+        self.node.publish(self.keys.metrics, "metrics", t=t, source="channel", grants=g, outcomes=o,
+                          counts=counts["exchanges"])
+        self.stats["steps"] += 1
 
 
 class _Quit(Exception):
