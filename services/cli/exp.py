@@ -54,6 +54,8 @@ class Client:
     def stream(self, path: str):
         """Yield (event, data) from a server-sent-events endpoint."""
         req = urllib.request.Request(self.url + path, headers={"Accept": "text/event-stream"})
+        if self.token:  # the live stream needs the token like every other endpoint
+            req.add_header("Authorization", f"Bearer {self.token}")
         try:
             resp = urllib.request.urlopen(req, timeout=600)
         except urllib.error.HTTPError as e:
