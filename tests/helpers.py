@@ -1,13 +1,13 @@
 """Small helpers shared by the process-level tests."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import psutil
 
+from services.mapf.maps import SHARED_MAPS
+
 # CI clones the repo with shared/ beside it; tests that need the benchmark files skip without them.
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-MAPS_DIR = SHARED / "maps"
+MAPS_DIR = SHARED_MAPS
+SHARED = SHARED_MAPS.parent
 
 
 def pids_gone(pids) -> bool:

@@ -1,8 +1,6 @@
 """The per-step MAC + PHY (AirInterface): budgets, determinism, ideal channel, DL rules."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -10,12 +8,11 @@ from hypothesis import strategies as st
 
 from channel_emulator.air import AirInterface, fov_peers
 from channel_emulator.schedulers import SCHEDULERS, SchedulerError
-from services.mapf.maps import resolve_map
+from services.mapf.maps import SHARED_MAPS, resolve_map
 from services.radio.config import RadioConfig, RadioConfigError
 from services.radio.messages import dl_bits, ul_bits
 
 GRID = resolve_map("gen:random:20x20:0.2:seed=2")
-SHARED_MAPS = Path(__file__).resolve().parents[2] / "shared" / "maps"
 
 
 def positions(seed: int, n: int, grid=GRID) -> np.ndarray:

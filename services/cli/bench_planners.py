@@ -34,11 +34,10 @@ BENCH_MAPS = ("random-32-32-20", "random-64-64-20", "maze-32-32-4", "den312d")
 def _maps_dir(maps_dir: str | None) -> str | None:
     if maps_dir:
         return maps_dir
-    for cand in (Path.cwd() / "shared" / "maps", Path(__file__).resolve().parents[3] / "shared" / "maps",
-                 Path(__file__).resolve().parents[2] / "shared" / "maps"):
-        if cand.is_dir():
-            return str(cand)
-    return None
+    from services.mapf.maps import shared_maps_dir
+
+    shared = shared_maps_dir()
+    return str(shared) if shared else None
 
 
 def episode(map_spec: str, agents: int, seed: int, controller: str, rch: float = 1.0, eps=(0.05, 0.05, 0.0),

@@ -15,7 +15,6 @@ import argparse
 import gc
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -27,14 +26,14 @@ FIELD_TARGET_MS = 500.0
 
 def _resolve(name: str, maps_dir):
     from services.mapf.grid import MapError
-    from services.mapf.maps import resolve_map
+    from services.mapf.maps import resolve_map, shared_maps_dir
 
     try:
         return resolve_map(name, maps_dir)
     except MapError:
         # the benchmark maps ship in shared/maps beside the repository checkout
-        shared = Path(__file__).resolve().parents[2].parent / "shared" / "maps"
-        if (shared / f"{name}.map").is_file():
+        shared = shared_maps_dir()
+        if shared and (shared / f"{name}.map").is_file():
             return resolve_map(name, shared)
         raise
 

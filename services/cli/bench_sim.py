@@ -24,7 +24,6 @@ import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -41,8 +40,10 @@ def default_maps_dir() -> str | None:
     """``$CDC_MAPS_DIR`` when set, else ``shared/maps`` beside the repository when it exists."""
     if os.environ.get("CDC_MAPS_DIR"):
         return None  # resolve_map reads it
-    shared = Path(__file__).resolve().parents[3] / "shared" / "maps"
-    return str(shared) if shared.is_dir() else None
+    from services.mapf.maps import shared_maps_dir
+
+    shared = shared_maps_dir()
+    return str(shared) if shared else None
 
 
 def select_configs(map_name: str | None, agents: int | None) -> list[tuple[str, int]]:

@@ -111,6 +111,17 @@ def parse_generator(spec: str) -> Grid:
     raise MapError(f"map {spec!r}: unknown generator {kind!r} (random, maze, empty)")
 
 
+SHARED_MAPS = Path(__file__).resolve().parents[2].parent / "shared" / "maps"
+
+
+def shared_maps_dir() -> Path | None:
+    """The benchmark maps of the project's data: ``shared/maps`` beside the repository checkout
+    (``../shared/maps`` from its root), or None when absent. The one place that knows this layout
+    (benchmarks and tests default to it); :func:`resolve_map` searches it only when it is passed
+    as ``maps_dir`` or listed in ``$CDC_MAPS_DIR``."""
+    return SHARED_MAPS if SHARED_MAPS.is_dir() else None
+
+
 def maps_search_path(maps_dir: str | os.PathLike | None = None) -> list[Path]:
     dirs: list[Path] = []
     if maps_dir:
