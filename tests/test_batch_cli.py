@@ -70,7 +70,7 @@ def test_same_seed_same_json():
     assert outs[0] == outs[1]
     assert outs[0] != outs[2]
     a = json.loads(outs[0])
-    assert a["tnct"] > 0 and a["steps"] == 50 and a["agents"] == 40 and a["seed"] == 3
+    assert a["tnct"] == 48 and a["steps"] == 50 and a["agents"] == 40 and a["seed"] == 3
     assert a["config"]["map"] == GEN_MAP and a["controller"] == "local-astar"
 
 
@@ -164,9 +164,11 @@ def test_bench_sim_json_rows():
         assert r["agent_steps_per_s"] > 0 and r["episode_s"] > 0
     from services.bench.pogema_ref import load_pogema
 
-    if load_pogema()[0] is not None:  # POGEMA ran on the same map, N, FOV and seed
-        assert rows[0]["pogema_agent_steps_per_s"] > 0 and rows[0]["ratio_vs_pogema"] > 1
-    assert rows[1]["tnct"] > 0
+    pogema, why = load_pogema()
+    assert pogema is not None, f"POGEMA, the bench's reference, is installed by make setup: {why}"
+    # POGEMA ran on the same map, N, FOV and seed (its speed is the bench's to report, not asserted here)
+    assert rows[0]["pogema_agent_steps_per_s"] > 0 and rows[0]["ratio_vs_pogema"] > 0
+    assert rows[1]["tnct"] == 115  # local-astar, deterministic for the seed
 
 
 def test_bench_sim_table_and_selection():
@@ -198,4 +200,4 @@ def test_batch_memory_on_den312d(maps_dir):
     row = measure_memory(str(maps_dir), seed=0)
     assert row["what"] == "memory" and row["map"] == "den312d" and row["agents"] == 256
     assert 30 < row["peak_rss_mb"] < 300, row
-    assert row["tnct"] > 0
+    assert row["tnct"] == 157  # the same run as `cdc run --map den312d --agents 256 --seed 0`

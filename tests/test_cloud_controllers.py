@@ -146,11 +146,15 @@ def test_registry_and_batch_runner_with_an_ideal_channel():
     from services.runner.config import RunConfig
     from services.runner.controllers import CONTROLLERS as REG
 
-    for name in ("odrm-astar", "pibt", "reserve-astar"):
+    # Deterministic for the seed (ODrM*'s budget is far above what this instance needs); every one of
+    # the 12 x 40 exchanges succeeds on the ideal channel at r_ch = 1. local-astar alone makes 25.
+    expected = {"odrm-astar": 28, "pibt": 30, "reserve-astar": 23}
+    for name, tnct in expected.items():
         assert name in REG
-        s = run_batch(RunConfig(map="gen:random:16x16:0.1:seed=2", agents=12, steps=12, seed=1, controller=name,
-                                channel="ideal", rch=1.0, tau_ms=10.0))
-        assert s["steps"] == 12 and s["tnct"] >= 0
+        s = run_batch(RunConfig(map="gen:random:16x16:0.1:seed=2", agents=12, steps=40, seed=1, controller=name,
+                                channel="ideal", rch=1.0, tau_ms=1000.0))
+        assert s["steps"] == 40 and s["tnct"] == tnct, (name, s["tnct"])
+        assert s["packets"]["attempted"] == s["packets"]["delivered"] == 12 * 40
 
 
 def test_expert_demonstrations(tmp_path):
@@ -189,16 +193,38 @@ def test_expert_demonstrations(tmp_path):
 
 def test_bench_planners_smoke(tmp_path):
     png = tmp_path / "scaling.png"
+    from services.cli.bench_planners import mean_ci95
+
     r = run_cdc("bench", "odrm", "--maps", "gen:random:16x16:0.2:seed=1", "--agents", "12", "--seeds", "2",
-                "--steps", "12", "--rch", "0.5,1", "--scaling-agents", "12", "--scaling-seeds", "1", "--plot", png,
-                "--json")
+                "--steps", "12", "--tau-ms", "1000", "--rch", "0.5,1", "--scaling-agents", "12", "--scaling-seeds", "1",
+                "--plot", png, "--json")
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
     assert len(res["tnct"]) == 1 and len(res["scaling"]) == 2 and png.stat().st_size > 1000
     row = res["tnct"][0]
-    assert len(row["local"]) == 2 and len(row["odrm"]) == 2 and row["odrm_ci95"] >= 0
+    assert row["local"] == [4, 2] and row["odrm"] == [4, 2]  # seeds 0, 1 (deterministic)
+    assert row["odrm_ci95"] == pytest.approx(mean_ci95([4, 2])[1]) == pytest.approx(12.7062, abs=1e-4)
+    # ours (tuned), our plain PIBT and pymapf's reference, all through the batch runner, all connected
     r = run_cdc("bench", "pibt", "--map", "gen:random:16x16:0.2:seed=1", "--agents", "20", "--seeds", "1",
-                "--steps", "16", "--repeats", "1", "--no-reference", "--json")
+                "--steps", "16", "--repeats", "1", "--json")
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
-    assert res["summary"]["tnct"] >= 0 and res["rows"][0]["conflicts"] == 0 and "odrm_tnct" in res["summary"]
+    row = res["rows"][0]
+    assert (row["tnct"], row["plain_tnct"], row["ref_tnct"], row["odrm_tnct"]) == (18, 15, 15, 15), row
+    assert row["conflicts"] == 0 and row["ref_failures"] == 0
+    assert res["reference"] == "pymapf.algorithms.pibt.pibt_step" and "BatchRun" in res["runner"]
+
+
+def test_bench_pibt_without_its_reference_is_an_error(monkeypatch, capsys):
+    """A missing pymapf is an error naming the fix, never a silently skipped row."""
+    import sys
+
+    from services.cli import main
+
+    monkeypatch.setitem(sys.modules, "pymapf", None)  # any import of pymapf now fails
+    monkeypatch.delitem(sys.modules, "pymapf.algorithms.pibt", raising=False)
+    monkeypatch.delitem(sys.modules, "pymapf.algorithms", raising=False)
+    rc = main(["bench", "pibt", "--map", "gen:empty:6x6", "--agents", "2", "--seeds", "1", "--steps", "2",
+               "--repeats", "1", "--no-odrm"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "pymapf" in err and "make setup" in err and "--no-reference" in err

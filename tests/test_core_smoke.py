@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from hypothesis import assume, given, settings, strategies as st
 
 from services.mapf.env import EnvConfig, LifelongEnv
 from services.mapf.maps import random_map
@@ -19,8 +19,7 @@ from services.runner.config import RunConfig
 def test_arbitration_invariants(seed, n, density):
     grid = random_map(10, 10, density, seed)
     usable = int(grid.component_size[grid.component_size >= 2].sum())
-    if usable < n:
-        return
+    assume(usable >= n)
     env = LifelongEnv(grid, EnvConfig(agents=n, steps=8, seed=seed, eps=(0.1, 0.2, 0.1)))
     rng = np.random.default_rng(seed)
     for _ in range(8):

@@ -87,7 +87,6 @@ def test_dashboard_runs_an_experiment_live(server, page):
     else:
         assert colours["gray"] > 0, colours
     assert page.text_content("#live-id") == eid
-    assert int(page.text_content("#live-tnct")) >= 0
 
     # the run finishes; the result plot is shown and loads
     page.wait_for_function("document.querySelector('#live-status').textContent === 'completed'", timeout=120_000)
@@ -99,6 +98,7 @@ def test_dashboard_runs_an_experiment_live(server, page):
     with httpx.Client(base_url=server.url) as c:
         e = c.get(f"/experiments/{eid}").json()
     assert e["status"] == "completed" and e["config"]["controller"] == controller
+    assert int(page.text_content("#live-tnct")) == e["tnct"] > 0  # the live view shows the run's final TNCT
     assert int(page.get_attribute("#grid", "data-frames")) >= 2
     assert not page.js_errors, page.js_errors
 

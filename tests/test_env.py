@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import assume, given, settings, strategies as st
 from scipy.stats import chisquare, kstest
 
 from edge_agent.local_astar import LocalAStar
@@ -325,8 +325,7 @@ def test_step_rejects_bad_actions_without_changing_state():
        eps=st.sampled_from([(0.0, 0.0, 0.0), (0.05, 0.05, 0.0), (0.2, 0.3, 0.2)]))
 def test_env_invariants(seed, n, density, eps):
     grid = random_map(9, 11, density, seed)
-    if int(grid.component_size[grid.component_size >= 2].sum()) < n:
-        return
+    assume(int(grid.component_size[grid.component_size >= 2].sum()) >= n)
     env = LifelongEnv(grid, EnvConfig(agents=n, steps=10, seed=seed, eps=eps))
     rng = np.random.default_rng(seed)
     for _ in range(10):

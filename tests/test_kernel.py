@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import assume, given, settings, strategies as st
 from scipy.stats import chisquare
 
 from services.mapf.grid import BACK, DELTAS, DOWN, LEFT, RIGHT, SIDES, STAY, UP, Grid
@@ -361,8 +361,7 @@ def test_kernel_matches_the_reference_and_keeps_invariants(seed, h, w, density, 
     rng = np.random.default_rng(seed)
     grid = random_map(h, w, density, seed)
     free = grid.free_cells
-    if len(free) == 0:
-        return
+    assume(len(free) > 0)
     n = max(1, int(round(fill * len(free))))
     pos = rng.choice(free, n, replace=False).astype(np.int64)
     intents = rng.integers(0, 5, n)

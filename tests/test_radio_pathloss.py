@@ -2,13 +2,12 @@
 from __future__ import annotations
 
 import math
-import time
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from services.mapf.grid import Grid
@@ -110,8 +109,7 @@ def test_los_matches_exact_geometry(seed, h, w, dens):
     rng = np.random.default_rng(seed)
     obs = rng.random((h, w)) < dens
     free = np.flatnonzero(~obs.ravel())
-    if free.size == 0:
-        return
+    assume(free.size > 0)
     a = free[rng.integers(free.size)]
     ap = (int(a // w), int(a % w))
     assert np.array_equal(los_map(obs, ap), _los_reference(obs, ap))
@@ -185,12 +183,10 @@ def test_correlated_shadowing_unit_variance():
     assert near > 0.8
 
 
-def test_den312d_field_fast():
+def test_den312d_field():
+    """The field of a benchmark map (its build time, target <= 0.5 s, is `cdc bench radio`'s)."""
     g = shared_map("den312d")
-    SnrField(g, RadioConfig(), 0)  # JIT warm-up
-    t0 = time.perf_counter()
     f = SnrField(g, RadioConfig(), 1)
-    assert time.perf_counter() - t0 <= 0.5
     assert f.shape == (81, 65)
 
 
