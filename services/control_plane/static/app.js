@@ -6,14 +6,19 @@ const state = { offset: 0, limit: 20, selected: null, source: null, map: null, m
                 frames: 0, selectedSweep: null };
 const TERMINAL = new Set(["completed", "failed", "stopped", "interrupted"]);
 
-function token() { return localStorage.getItem("cdc_token") || ""; }
+// The API token (when the control plane has one): asked for once, kept for this tab only.
+function token() { return sessionStorage.getItem("cdc_token") || ""; }
+function authHeaders(extra) {
+  const h = Object.assign({}, extra || {});
+  if (token()) h["Authorization"] = "Bearer " + token();
+  return h;
+}
+function askToken() { $("#token-box").hidden = false; $("#token").focus(); }
 
 async function api(method, path, body) {
-  const headers = {};
-  if (body !== undefined) headers["Content-Type"] = "application/json";
-  if (token()) headers["Authorization"] = "Bearer " + token();
+  const headers = authHeaders(body !== undefined ? { "Content-Type": "application/json" } : {});
   const r = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
-  if (r.status === 401) $("#token-box").hidden = false;
+  if (r.status === 401) askToken();
   let data = null;
   const ct = r.headers.get("content-type") || "";
   if (ct.includes("json")) data = await r.json();
@@ -39,7 +44,7 @@ async function loadOptions() {
     $("#f-mode").innerHTML = c.modes.map((x) => `<option>${esc(x)}</option>`).join("");
     const h = await api("GET", "/health");
     $("#health").textContent = `K=${h.max_parallel} · schema v${h.schema_version}` + (h.auth ? " · token required" : "");
-    if (h.auth && !token()) $("#token-box").hidden = false;
+    if (h.auth && !token()) askToken();
   } catch (e) { console.warn(e); }
 }
 
@@ -99,7 +104,7 @@ async function refreshSweeps() {
     const done = (s.counts.completed || 0);
     return `<tr data-sweep="${esc(s.id)}" class="${s.id === state.selectedSweep ? "selected" : ""}">
       <td>${esc(s.id)}</td><td>${esc(s.name || "")}</td><td>${statusTag(s.status)}</td>
-      <td>${done}/${s.n_experiments}</td><td><a href="/sweeps/${esc(s.id)}/plot.png" target="_blank">plot</a></td></tr>`;
+      <td>${done}/${s.n_experiments}</td><td><a href="/sweeps/${esc(s.id)}/plot.png" data-open="/sweeps/${esc(s.id)}/plot.png">plot</a></td></tr>`;
   }).join("");
   if (state.selectedSweep) showSweep(state.selectedSweep, false);
 }
@@ -127,7 +132,7 @@ async function showSweep(id, force = true) {
   $("#sweep-id").textContent = `${id} · ${s.status}`;
   const key = JSON.stringify(s.counts);
   if (force || key !== lastSweepKey) {
-    $("#sweep-plot").src = `/sweeps/${id}/plot.png?ts=${Date.now()}`;
+    setImage($("#sweep-plot"), `/sweeps/${id}/plot.png?ts=${Date.now()}`);
     lastSweepKey = key;
   }
   const axes = s.axes.filter((a) => a !== "seed");
@@ -139,6 +144,70 @@ async function showSweep(id, force = true) {
 }
 
 // ---- the live view ---------------------------------------------------------------------------
+// Server-sent events read through fetch (EventSource cannot send the Authorization header).
+// Returns a handle with close(); reconnects while the run is live, like EventSource.
+function openStream(path, handlers) {
+  const ctl = { closed: false, abort: null };
+  ctl.close = () => { ctl.closed = true; if (ctl.abort) ctl.abort.abort(); };
+  async function once() {
+    ctl.abort = new AbortController();
+    const r = await fetch(path, { headers: authHeaders({ Accept: "text/event-stream" }), signal: ctl.abort.signal });
+    if (r.status === 401) { askToken(); throw new Error("unauthorized"); }
+    if (!r.ok || !r.body) throw new Error(r.statusText);
+    const reader = r.body.getReader();
+    const dec = new TextDecoder();
+    let buf = "";
+    for (;;) {
+      const { value, done } = await reader.read();
+      if (done) return;
+      buf += dec.decode(value, { stream: true });
+      let i;
+      while ((i = buf.indexOf("\n\n")) >= 0) {
+        const block = buf.slice(0, i); buf = buf.slice(i + 2);
+        let event = "message"; const data = [];
+        for (const line of block.split("\n")) {
+          if (line.startsWith("event:")) event = line.slice(6).trim();
+          else if (line.startsWith("data:")) data.push(line.slice(5).trim());
+        }
+        if (data.length && handlers[event]) handlers[event](data.join("\n"));
+        if (ctl.closed) return;
+      }
+    }
+  }
+  (async () => {
+    while (!ctl.closed) {
+      try { await once(); } catch (e) { if (ctl.closed) return; }
+      if (!ctl.closed) await new Promise((res) => setTimeout(res, 1000));
+    }
+  })();
+  return ctl;
+}
+
+// An image or a file behind the token: fetched with the header, shown or opened as a blob URL.
+async function fetchBlob(path) {
+  const r = await fetch(path, { headers: authHeaders() });
+  if (r.status === 401) askToken();
+  if (!r.ok) throw new Error(r.statusText);
+  return URL.createObjectURL(await r.blob());
+}
+async function setImage(img, path) {
+  try {
+    const url = await fetchBlob(path);
+    if (img.dataset.blob) URL.revokeObjectURL(img.dataset.blob);
+    img.dataset.blob = url; img.src = url;
+  } catch (e) { console.warn(e); }
+}
+async function openAuthorized(path, filename) {
+  try {
+    const url = await fetchBlob(path);
+    const a = document.createElement("a");
+    a.href = url;
+    if (filename) a.download = filename; else a.target = "_blank";
+    document.body.appendChild(a); a.click(); a.remove();
+    setTimeout(() => URL.revokeObjectURL(url), 60000);
+  } catch (e) { alert(e.message); }
+}
+
 function select(id) {
   if (state.source) { state.source.close(); state.source = null; }
   state.selected = id; state.series = []; state.map = null; state.mapCanvas = null;
@@ -147,23 +216,24 @@ function select(id) {
   const canvas = $("#grid");
   canvas.dataset.t = "-1";
   document.querySelectorAll("#experiments tbody tr").forEach((tr) => tr.classList.toggle("selected", tr.dataset.id === id));
-  const src = new EventSource(`/experiments/${id}/stream`);
+  const src = openStream(`/experiments/${id}/stream`, {
+    init: (data) => {
+      const d = JSON.parse(data);
+      state.series = [];  // a reconnect starts the series again
+      setMap(d.map);
+      $("#live-status").textContent = d.status;
+    },
+    state: (data) => onState(JSON.parse(data)),
+    end: (data) => {
+      const d = JSON.parse(data);
+      src.close();
+      if (state.source === src) state.source = null;
+      $("#live-status").textContent = d.status;
+      showResult(id);
+      refreshExperiments();
+    },
+  });
   state.source = src;
-  src.addEventListener("init", (ev) => {
-    const d = JSON.parse(ev.data);
-    setMap(d.map);
-    $("#live-status").textContent = d.status;
-  });
-  src.addEventListener("state", (ev) => onState(JSON.parse(ev.data)));
-  src.addEventListener("end", (ev) => {
-    const d = JSON.parse(ev.data);
-    src.close();
-    if (state.source === src) state.source = null;
-    $("#live-status").textContent = d.status;
-    showResult(id);
-    refreshExperiments();
-  });
-  src.onerror = () => { /* EventSource reconnects by itself while the run is live */ };
 }
 
 function setMap(m) {
@@ -245,9 +315,12 @@ function drawChart() {
 
 function showResult(id) {
   $("#result").hidden = false;
-  $("#result-plot").src = `/experiments/${id}/plot.png?ts=${Date.now()}`;
-  $("#metrics-link").href = `/experiments/${id}/metrics`;
-  $("#recording-link").href = `/experiments/${id}/recording`;
+  setImage($("#result-plot"), `/experiments/${id}/plot.png?ts=${Date.now()}`);
+  // real hrefs (what the link points at); a click fetches them with the token (see init)
+  for (const [sel, path] of [["#metrics-link", "metrics"], ["#recording-link", "recording"]]) {
+    $(sel).href = `/experiments/${id}/${path}`; $(sel).dataset.open = `/experiments/${id}/${path}`;
+  }
+  $("#recording-link").dataset.filename = `${id}.mcap`;
 }
 
 // ---- wiring ----------------------------------------------------------------------------------
@@ -261,9 +334,23 @@ function init() {
   $("#filter-status").addEventListener("change", () => { state.offset = 0; refreshExperiments(); });
   $("#prev-page").addEventListener("click", () => { state.offset = Math.max(0, state.offset - state.limit); refreshExperiments(); });
   $("#next-page").addEventListener("click", () => { state.offset += state.limit; refreshExperiments(); });
-  $("#token-save").addEventListener("click", () => { localStorage.setItem("cdc_token", $("#token").value); $("#token-box").hidden = true; });
+  const saveToken = () => {
+    sessionStorage.setItem("cdc_token", $("#token").value.trim());
+    $("#token").value = ""; $("#token-box").hidden = true;
+    loadOptions(); refreshExperiments(); refreshSweeps();
+    if (state.selected) select(state.selected);
+  };
+  $("#token-save").addEventListener("click", saveToken);
+  $("#token").addEventListener("keydown", (ev) => { if (ev.key === "Enter") saveToken(); });
+  // links to files behind the token (plots, metrics JSON, recordings): fetched with it, then opened
+  document.addEventListener("click", (ev) => {
+    const a = ev.target.closest("a[data-open]");
+    if (!a) return;
+    ev.preventDefault();
+    openAuthorized(a.dataset.open, a.dataset.filename);
+  });
   const h = new URLSearchParams(location.hash.slice(1));
-  if (h.get("token")) { localStorage.setItem("cdc_token", h.get("token")); history.replaceState(null, "", location.pathname); }
+  if (h.get("token")) { sessionStorage.setItem("cdc_token", h.get("token")); history.replaceState(null, "", location.pathname); }
   loadOptions();
   refreshExperiments();
   refreshSweeps();
