@@ -7,7 +7,7 @@ STAMP := .venv/.installed
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml Makefile
+$(STAMP): pyproject.toml Makefile tools/mcap-ts/package-lock.json
 	test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip
 	# torch for training and for the test that an edge process imports none of numba, scipy, torch
@@ -26,6 +26,11 @@ $(STAMP): pyproject.toml Makefile
 	# The PostgreSQL server for tests/test_api_postgres.py (a throwaway server per test run; skipped where apt is absent).
 	command -v initdb >/dev/null 2>&1 || ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || ! command -v apt-get >/dev/null 2>&1 || \
 		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null)
+	# The official TypeScript MCAP reader (@mcap/core's McapIndexedReader, what Foxglove seeks with)
+	# and Foxglove's published JSON Schemas, for the recording tests (tools/mcap-ts; Node.js >= 18).
+	command -v npm >/dev/null 2>&1 || ! command -v apt-get >/dev/null 2>&1 || \
+		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nodejs npm >/dev/null)
+	cd tools/mcap-ts && npm ci --no-audit --no-fund --loglevel=error
 	touch $(STAMP)
 
 run: setup

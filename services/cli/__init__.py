@@ -17,6 +17,7 @@ GROUPS = [
     "services.cli.exp",
     "services.cli.service",
     "services.cli.router",
+    "services.cli.recording",
 ]
 
 

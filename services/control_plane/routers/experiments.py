@@ -1,8 +1,9 @@
-"""``/experiments``: submit, list, show, metrics, stop, delete, recording, plot."""
+"""``/experiments``: submit, list, show, metrics, stop, delete, recording, animation, plot."""
 from __future__ import annotations
 
 import math
 import shutil
+import threading
 from typing import Optional
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
@@ -21,6 +22,7 @@ _EID = {"eid": "$response.body#/id"}
 EXPERIMENT_LINKS = {name: {"operationId": op, "parameters": _EID} for name, op in (
     ("GetExperiment", "get_experiment"), ("GetMetrics", "get_metrics"), ("GetState", "get_state"),
     ("GetMap", "get_map"), ("GetRecording", "get_recording"), ("GetPlot", "get_plot"),
+    ("GetAnimation", "get_animation"),
     ("StopExperiment", "stop_experiment"), ("DeleteExperiment", "delete_experiment"))}
 
 _FIELDS = ("id", "status", "sweep_id", "cell", "created_at", "started_at", "finished_at", "updated_at", "tnct",
@@ -184,6 +186,36 @@ def recording(eid: str, request: Request):
     return StreamingResponse(chunks(), media_type="application/octet-stream",
                              headers={"Content-Length": str(size),
                                       "Content-Disposition": f'attachment; filename="{eid}.mcap"'})
+
+
+_RENDER_LOCK = threading.Lock()  # one animation renders at a time (CPU-bound; the others wait for it)
+
+
+@router.get("/{eid}/animation.gif", operation_id="get_animation",
+            responses={**R404, 409: ERR, 200: {"content": {"image/gif": {}}}}, response_class=FileResponse,
+            summary="The finished run animated (map, robots coloured by link state, goals, completed tasks): "
+                    "rendered once from its recording, as `cdc recording render` does")
+def animation(eid: str, request: Request):
+    from services.recorder.mcap_writer import RecordingError
+    from services.recorder.render import render
+
+    c = cp(request)
+    exp = c.store.get_experiment(eid, config=False)
+    if exp is None:
+        raise not_found("experiment", eid)
+    if exp["status"] not in TERMINAL:
+        raise HTTPException(409, f"experiment {eid} is {exp['status']}: its animation is rendered once it has finished")
+    rec = c.settings.data_dir / eid / "recording.mcap"
+    if not rec.is_file():
+        raise HTTPException(404, f"experiment {eid} has no recording")
+    gif = rec.with_name("animation.gif")
+    with _RENDER_LOCK:
+        if not gif.is_file() or gif.stat().st_mtime < rec.stat().st_mtime:
+            try:
+                render(rec, gif)
+            except RecordingError as e:  # e.g. a run stopped before its first step
+                raise HTTPException(404, f"experiment {eid}: {str(e).split(': ', 1)[-1]}") from None
+    return FileResponse(gif, media_type="image/gif", headers={"Cache-Control": "no-store"})
 
 
 @router.get("/{eid}/plot.png", operation_id="get_plot", responses={**R404, 200: {"content": {"image/png": {}}}}, response_class=Response,

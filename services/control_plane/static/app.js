@@ -317,7 +317,8 @@ function showResult(id) {
   $("#result").hidden = false;
   setImage($("#result-plot"), `/experiments/${id}/plot.png?ts=${Date.now()}`);
   // real hrefs (what the link points at); a click fetches them with the token (see init)
-  for (const [sel, path] of [["#metrics-link", "metrics"], ["#recording-link", "recording"]]) {
+  for (const [sel, path] of [["#metrics-link", "metrics"], ["#recording-link", "recording"],
+                             ["#animation-link", "animation.gif"]]) {
     $(sel).href = `/experiments/${id}/${path}`; $(sel).dataset.open = `/experiments/${id}/${path}`;
   }
   $("#recording-link").dataset.filename = `${id}.mcap`;
