@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.mapf import rng as streams
 from services.mapf.grid import Grid
 from services.mapf.fov import fov_peers
 from services.radio.config import RadioConfig
@@ -31,7 +32,7 @@ class ChannelCore:
         radio = RadioConfig(**overrides)
         self.air = AirInterface(grid, radio, cfg.scheduler, float(cfg.rch), int(cfg.agents), int(cfg.seed),
                                 ideal=cfg.channel == "ideal", fov=self.fov)
-        self.rng = np.random.default_rng([int(cfg.seed), 6])
+        self.rng = np.random.default_rng([int(cfg.seed), streams.CHANNEL])
         self.n = int(cfg.agents)
         self._totals = {"ul": _zero(), "dl": _zero()}
         self._reset_step()

@@ -16,13 +16,11 @@ import numpy as np
 
 from services.bus import packets
 from services.mapf.controller import Observation, combine, one_hot_logits, select_actions
-from services.mapf.rng import keyed_uniforms
-
-STREAM_SELECT = 4
+from services.mapf.rng import EDGE_SELECT, keyed_uniforms
 
 
 def selection_uniforms(seed: int, obs: Observation) -> np.ndarray:
-    return keyed_uniforms(seed, STREAM_SELECT, obs.t, obs.agent_ids, 1)[:, 0]
+    return keyed_uniforms(seed, EDGE_SELECT, obs.t, obs.agent_ids, 1)[:, 0]
 
 
 def ul_packets(obs: Observation, granted: np.ndarray, hidden: np.ndarray | None, width: int,

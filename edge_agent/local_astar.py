@@ -16,7 +16,7 @@ import numpy as np
 from services.mapf.grid import Grid
 from services.mapf.fields import UNREACHABLE, FieldCache
 from services.mapf.controller import Observation
-from services.mapf.rng import keyed_uniforms
+from services.mapf.rng import EDGE_ESCAPE, keyed_uniforms
 
 # Penalty (in path steps) for a progress move into a cell where the FOV shows an agent: enough to
 # prefer an equally short free move, too little to prefer waiting or a detour.
@@ -92,7 +92,7 @@ class LocalAStar:
         self._stuck *= same
         if self._stuck.max(initial=0) >= STUCK_STEPS:  # (the draw is keyed: skipping it when nobody is stuck changes nothing)
             stuck = self._stuck >= STUCK_STEPS
-            u = keyed_uniforms(self._seed, 5, obs.t, obs.agent_ids, 5)
+            u = keyed_uniforms(self._seed, EDGE_ESCAPE, obs.t, obs.agent_ids, 5)
             escape = stuck & (u[:, 0] < ESCAPE_P)
             if escape.any():
                 free = (moves[escape] < self.grid.size) & ~occupied[escape]

@@ -14,6 +14,7 @@ from types import ModuleType
 
 import numpy as np
 
+from services.mapf import rng as streams
 from services.mapf.grid import Grid
 
 POGEMA_VERSION = "1.4.0"
@@ -59,7 +60,7 @@ def time_random_steps(env, agents: int, steps: int, seed: int, warmup: int = 5) 
     """Seconds for ``steps`` calls of ``env.step`` with seeded random actions (after ``warmup``).
     The environment must have been created with ``max_steps >= warmup + steps``."""
     env.reset(seed=int(seed))
-    rng = np.random.default_rng([int(seed), 0x706F67])
+    rng = np.random.default_rng([int(seed), streams.BENCH_POGEMA_ACTIONS])
     acts = rng.integers(0, 5, (warmup + steps, agents)).tolist()
     for k in range(warmup):
         env.step(acts[k])

@@ -18,6 +18,8 @@ import time
 
 import numpy as np
 
+from services.mapf import rng as streams
+
 SCHED_MAP = "random-64-64-20"
 FIELD_MAP = "den312d"
 SCHED_TARGET_MS = 2.0
@@ -44,14 +46,14 @@ def bench_schedulers(grid, agents: int = 256, steps: int = 300, rchs=(0.25, 1.0)
     from channel_emulator.schedulers import SCHEDULERS
 
     rows = []
-    prng = np.random.default_rng([seed, 1])
+    prng = np.random.default_rng([seed, streams.BENCH_RADIO_POSITIONS])
     warm = 20
     pos_all = [prng.choice(grid.free_cells, agents, replace=False) for _ in range(steps + warm)]
     csr = [fov_peers(grid, p) for p in pos_all]
     for name in schedulers or list(SCHEDULERS):
         for rch in rchs:
             air = AirInterface(grid, None, name, rch, agents, seed=seed)
-            rng = np.random.default_rng([seed, 2])
+            rng = np.random.default_rng([seed, streams.BENCH_RADIO_DRAWS])
             times = np.empty(steps)
             delivered = attempted = 0
             gc.collect()

@@ -27,6 +27,8 @@ import time
 
 import numpy as np
 
+from services.mapf import rng as streams
+
 DEFAULT_CONFIGS = [("random-32-32-20", 32), ("random-32-32-20", 64), ("random-32-32-20", 128),
                    ("random-32-32-20", 256), ("random-64-64-20", 256)]
 HORIZON = 128
@@ -62,7 +64,7 @@ def time_env(grid, agents: int, steps: int, seed: int, fov: int) -> float:
     from services.mapf.env import EnvConfig, LifelongEnv
 
     env = LifelongEnv(grid, EnvConfig(agents=agents, steps=steps + 10, seed=seed, fov=fov))
-    rng = np.random.default_rng([seed, 0x62656E])
+    rng = np.random.default_rng([seed, streams.BENCH_SIM_ACTIONS])
     acts = rng.integers(0, 5, (steps + 5, agents))
     for k in range(5):  # warm-up (compiled kernels are loaded from the numba cache on first call)
         env.step(acts[k])

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import rng as streams
 from .grid import ConfigError, Grid, MapError
 from .heuristics import DistanceCache
 from .kernel import EVENT_NAMES, WAIT_NAMES, actions_valid, step_all
@@ -121,16 +122,16 @@ class LifelongEnv:
     # ------------------------------------------------------------------ state
     def reset(self) -> Observation:
         seed = int(self.config.seed)
-        self._rng_kernel = np.random.default_rng([seed, 1])
+        self._rng_kernel = np.random.default_rng([seed, streams.ENV_KERNEL])
         self._u_block = np.empty((0, 3, self.n))
         self._u_next = 0
-        self._rng_goals = np.random.default_rng([seed, 2])
+        self._rng_goals = np.random.default_rng([seed, streams.ENV_GOALS])
         self.t = 0
         self.episode = Episode()
         n, g = self.n, self.grid
         if self.scen is None:
             ok = np.flatnonzero((g.component >= 0) & (g.component_size[np.maximum(g.component, 0)] >= 2))
-            starts = np.random.default_rng([seed, 3]).choice(ok, size=n, replace=False)
+            starts = np.random.default_rng([seed, streams.ENV_STARTS]).choice(ok, size=n, replace=False)
             self.pos = starts.astype(np.int64)
             self.goals = np.empty(n, np.int64)
             self._assign_random_goals(np.arange(n))

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import rng as streams
 from .grid import Grid, MapError
 from .movingai import read_map
 
@@ -25,14 +26,14 @@ MAX_GEN_SIDE = 1024
 
 def random_map(height: int, width: int, density: float, seed: int = 0) -> Grid:
     """Each cell an obstacle with probability ``density`` (seeded)."""
-    rng = np.random.default_rng([seed, 0x6D6170])
+    rng = np.random.default_rng([seed, streams.MAP_RANDOM])
     obs = rng.random((height, width)) < density
     return Grid(obs, name=f"gen:random:{height}x{width}:{density:g}:seed={seed}")
 
 
 def maze_map(height: int, width: int, corridor: int = 1, seed: int = 0) -> Grid:
     """A perfect maze (randomized depth-first search) with corridors and walls ``corridor`` cells wide."""
-    rng = np.random.default_rng([seed, 0x6D617A])
+    rng = np.random.default_rng([seed, streams.MAP_MAZE])
     step = 2 * corridor
     ch = max(1, (height + corridor) // step)
     cw = max(1, (width + corridor) // step)

@@ -24,6 +24,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from . import rng as streams
+
 
 @nb.njit(cache=True, nogil=True)
 def pibt_step(nbr, dist, pos, order, fixed_next, tie, avoid_occupied, occ_now, occ_next, q_to):
@@ -182,7 +184,7 @@ class Pibt:
         self.nbr = np.ascontiguousarray(grid.neighbors, dtype=np.int64)
         self.dist = np.empty((self.n, grid.size), np.int32)
         self.goals = np.full(self.n, -1, np.int64)
-        self.rng = np.random.default_rng([int(seed), 0x50494254])
+        self.rng = np.random.default_rng([int(seed), streams.PIBT])
         self.offset = self.rng.random(self.n)
         self.assigned_t = np.zeros(self.n, np.int64)  # step at which the current goal was first seen
         self.avoid_occupied = bool(avoid_occupied)

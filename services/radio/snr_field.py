@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from services.mapf import rng as streams
 from services.mapf.grid import Grid
 
 from .config import RadioConfig
@@ -65,7 +66,7 @@ class SnrField:
         model = cfg.model
         self.path_loss_db = model.loss_db(self.distance_m, cfg.f0_ghz, self.los, cfg.d_min_m)
         if cfg.shadowing:
-            rng = np.random.default_rng([int(seed) & 0xFFFFFFFFFFFF, 0x5AD0])
+            rng = np.random.default_rng([int(seed) & 0xFFFFFFFFFFFF, streams.SHADOWING])
             z_los = correlated_normal((h, w), model.corr_los_m / cfg.cell_size_m, rng)
             z_nlos = correlated_normal((h, w), model.corr_nlos_m / cfg.cell_size_m, rng)
             self.shadowing_db = np.where(self.los, model.sigma_los_db * z_los, model.sigma_nlos_db * z_nlos)
