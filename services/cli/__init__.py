@@ -29,14 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cdc", description="CDC-MAPF: network-timed lifelong MAPF emulator")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for mod in GROUPS:
-        try:
-            m = importlib.import_module(mod)
-        except ModuleNotFoundError as e:
-            if e.name == mod:
-                continue  # a group not written yet
-            raise
-        m.register(sub)
+    for mod in GROUPS:  # every group exists: a missing module is an error, never a silently absent command
+        importlib.import_module(mod).register(sub)
     return parser
 
 

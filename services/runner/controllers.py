@@ -1,8 +1,9 @@
 """Controller registry: a name -> the edge controller and (optionally) the cloud controller.
 
 The top floor composes here; ``edge_agent`` and ``cloud_server`` never import each other.
-Cloud controllers are imported lazily so a registry entry whose module is absent is simply
-not offered.
+Controllers are imported when first made (an edge process loads only its own); every entry's
+module exists, so a missing one is an error (tests/test_registry.py), never a silently absent
+controller.
 """
 from __future__ import annotations
 
@@ -43,15 +44,4 @@ _ALL = [
 ]
 
 
-def _available(spec: ControllerSpec) -> bool:
-    for ref in (spec.edge, spec.cloud):
-        if ref is None:
-            continue
-        try:
-            importlib.import_module(ref.split(":")[0])
-        except ModuleNotFoundError:
-            return False
-    return True
-
-
-CONTROLLERS = {s.name: s for s in _ALL if _available(s)}
+CONTROLLERS = {s.name: s for s in _ALL}

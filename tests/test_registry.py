@@ -1,0 +1,42 @@
+"""No silent fallbacks: every registered controller and every CLI command group exists, and a
+missing one is an error, not an entry quietly left out."""
+from __future__ import annotations
+
+import importlib
+
+import pytest
+
+import services.cli as cli
+from services.runner import controllers
+from services.runner.controllers import CONTROLLERS, ControllerSpec
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+def test_every_registered_controller_resolves(name):
+    spec = CONTROLLERS[name]
+    for ref in (spec.edge, spec.cloud):
+        if ref is not None:
+            mod, cls = ref.split(":")
+            assert isinstance(getattr(importlib.import_module(mod), cls), type), ref
+
+
+def test_registry_offers_every_entry():
+    assert set(CONTROLLERS) == {s.name for s in controllers._ALL}
+
+
+def test_a_missing_controller_module_fails_loudly():
+    spec = ControllerSpec("ghost", "edge_agent.no_such_module:Ghost")
+    with pytest.raises(ModuleNotFoundError):
+        spec.make_edge()
+
+
+def test_every_command_group_registers():
+    parser = cli.build_parser()
+    names = set(parser._subparsers._group_actions[0].choices)
+    assert {"run", "serve", "world", "edge", "channel", "cloud", "launch", "bench"} <= names
+
+
+def test_a_missing_command_module_fails_loudly(monkeypatch):
+    monkeypatch.setattr(cli, "GROUPS", [*cli.GROUPS, "services.cli.no_such_group"])
+    with pytest.raises(ModuleNotFoundError):
+        cli.build_parser()
