@@ -40,3 +40,12 @@ def test_a_missing_command_module_fails_loudly(monkeypatch):
     monkeypatch.setattr(cli, "GROUPS", [*cli.GROUPS, "services.cli.no_such_group"])
     with pytest.raises(ModuleNotFoundError):
         cli.build_parser()
+
+
+def test_every_bench_family_registers():
+    from services.cli import bench
+
+    parser = cli.build_parser()
+    bench_parser = parser._subparsers._group_actions[0].choices["bench"]
+    names = set(bench_parser._subparsers._group_actions[0].choices)
+    assert len(names) >= len(bench.FAMILIES) and {"sim", "radio", "service", "api"} <= names

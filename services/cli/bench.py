@@ -19,13 +19,5 @@ def register(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks (sim, radio, pibt, odrm, service, api)")
     bsub = p.add_subparsers(dest="bench", metavar="BENCH")
     bsub.required = True
-    for mod, fn in FAMILIES:
-        try:
-            m = importlib.import_module(mod)
-        except ModuleNotFoundError as e:
-            if e.name == mod:
-                continue
-            raise
-        add = getattr(m, fn, None)
-        if add is not None:  # a family still being written registers nothing
-            add(bsub)
+    for mod, fn in FAMILIES:  # every family exists: a missing module or function is an error
+        getattr(importlib.import_module(mod), fn)(bsub)
