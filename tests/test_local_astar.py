@@ -1,9 +1,6 @@
 """``local-astar``: legal actions only, shortest paths, independence from the process split,
-better than random, and an on-board runtime that never imports torch."""
+better than random (what an edge process imports: tests/test_edge_imports.py)."""
 from __future__ import annotations
-
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -14,7 +11,7 @@ from services.mapf.env import EnvConfig, LifelongEnv
 from services.mapf.grid import Grid
 from services.mapf.maps import maze_map, random_map
 
-from .conftest import REPO, reference_bfs
+from .conftest import reference_bfs
 
 
 def episode(grid: Grid, n: int, steps: int, seed: int, policy: str = "astar", eps=(0.05, 0.05, 0.0),
@@ -98,12 +95,6 @@ def test_same_actions_however_agents_are_split():
         escapes += int((logits > 1e5).any(axis=1).sum())  # a sidestep was chosen
         env.step(select_actions(logits, obs.mask))
     assert escapes > 0  # the deadlock escape (keyed randomness) was exercised
-
-
-def test_edge_agent_never_imports_torch():
-    code = "import edge_agent.local_astar, sys; assert 'torch' not in sys.modules, 'torch imported'"
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
-    assert p.returncode == 0, p.stderr
 
 
 def test_logits_match_a_plain_per_agent_reading():

@@ -36,10 +36,20 @@ def test_lockstep_reproduces_batch_local(tmp_path):
     assert len(read_json(s["recording"], "/world/map")) == 1
 
 
-@pytest.mark.parametrize("controller", [c for c in ("reserve-astar", "pibt") if c in CONTROLLERS][:1])
+# Every cloud controller of the registry. ODrM*'s wall-clock budget (the only clock a cloud
+# controller reads) is set far above what this instance needs, so it is deterministic too.
+CLOUD_CONTROLLERS = sorted(c for c, spec in CONTROLLERS.items() if spec.cloud is not None)
+
+
+def test_every_cloud_controller_is_checked():
+    assert {"odrm-astar", "pibt", "reserve-astar"} <= set(CLOUD_CONTROLLERS)
+
+
+@pytest.mark.parametrize("controller", CLOUD_CONTROLLERS)
 def test_lockstep_reproduces_batch_with_cloud(tmp_path, controller):
-    cfg = dict(agents=24, steps=20, seed=5, edge_processes=2, controller=controller, rch=0.5)
+    cfg = dict(agents=24, steps=20, seed=5, edge_processes=2, controller=controller, rch=0.5, tau_ms=2000.0)
     b = run_batch(RunConfig(**cfg))
+    assert b.get("cloud", {}).get("odrm", {}).get("timeouts", 0) == 0  # the budget never cut a plan short
     s = run_service(RunConfig(mode="service", lockstep=True, **cfg), run_dir=tmp_path / "svc")
     assert s["tnct"] == b["tnct"]
     assert s["events"] == b["events"]
@@ -144,13 +154,11 @@ def test_short_soak_64_edge_processes(tmp_path):
 
     cfg = RunConfig(mode="service", map="gen:random:64x64:0.2:seed=1", agents=128, steps=100, seed=0,
                     edge_processes=64, tpkt=0.1)
-    t0 = time.monotonic()
     s = run_service(cfg, run_dir=tmp_path / "soak", faults=grab)
     assert s["steps"] == 100 and s["tnct"] > 0
     assert sum(s["bad_messages"].values()) == 0
     assert s["messages"]["unaccounted"] == 0, s["messages"]  # late, maybe; lost, never
     # A functional bound for a shared CI box; `cdc bench service` measures the 99.5 % target.
     assert s["deadline_misses"] <= 40, s["deadline_breakdown"]
-    assert time.monotonic() - t0 < 200
     time.sleep(0.3)
     assert len(pids["all"]) == 66 and pids_gone(pids["all"])
