@@ -28,7 +28,7 @@ from services.control_plane.serverproc import ServerProcess, free_port
 SMALL = {"map": "gen:random:16x16:0.1:seed=2", "agents": 8, "steps": 30, "seed": 1, "controller": "reserve-astar"}
 TERMINAL = {"completed", "failed", "stopped", "interrupted"}
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
 
 
 def _pg_bindir() -> Path | None:

@@ -13,6 +13,7 @@ import pytest
 from services.control_plane.serverproc import ServerProcess
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+pytestmark = pytest.mark.slow  # a real browser and real experiments
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 BLUE, ORANGE, GRAY = (0x25, 0x63, 0xEB), (0xF9, 0x73, 0x16), (0x6B, 0x72, 0x80)

@@ -20,7 +20,7 @@ from services.runner.config import RunConfig
 from tests.helpers import pids_gone
 
 _WHY = netns_support()
-pytestmark = [pytest.mark.timeout(180), pytest.mark.skipif(_WHY is not None, reason=f"needs network namespaces: {_WHY}")]
+pytestmark = [pytest.mark.timeout(180), pytest.mark.slow, pytest.mark.skipif(_WHY is not None, reason=f"needs network namespaces: {_WHY}")]
 
 
 

@@ -17,7 +17,7 @@ from services.runner.config import RunConfig
 from services.runner.service import run_service
 from tests.helpers import pids_gone
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]
 
 
 

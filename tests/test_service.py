@@ -144,6 +144,7 @@ def test_cloud_fault_falls_back_to_local_and_resumes(tmp_path):
     assert s["packets"]["lost_deadline"] > 0
 
 
+@pytest.mark.slow
 def test_short_soak_64_edge_processes(tmp_path):
     """The bounded soak of the suite: 64 edge processes x 100 steps at T_pkt = 100 ms. The long
     soak (N=256, 1,000 steps) is `cdc bench service`."""
