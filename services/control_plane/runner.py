@@ -7,10 +7,16 @@ exits. Stops are asked of the worker with SIGTERM; a worker that does not finish
 grace period loses its whole process group to SIGKILL.
 
 Recovery on start: every experiment the store still marks ``running`` belonged to a control
-plane that died. Its worker, if still alive and really ours (its command line names the worker
-module and the experiment), is killed with its process group, as is any other process carrying
-the run's environment marker; the experiment is marked ``interrupted``. Queued experiments stay
-queued and run.
+plane that died. Workers do not depend on their control plane (they run on, bounded by their step
+count, and write to the store as before), so a worker that is still alive and really ours (its
+command line names the worker module and the experiment, and it started after the experiment was
+claimed) is **re-adopted**: it counts against the queue bound, the API stops it like any other,
+and when it exits its status stands as it wrote it. Only an experiment whose worker is gone is
+marked ``interrupted``, and whatever of its run is left (service-mode role processes carry the
+run's environment marker) is killed. Queued experiments stay queued and run.
+
+A worker that dies under a live control plane leaves its experiment ``interrupted`` when a signal
+killed it (what it recorded up to then stays), ``failed`` with its exit code otherwise.
 """
 from __future__ import annotations
 
@@ -38,19 +44,55 @@ def store_key(settings: Settings) -> str:
 
 @dataclass
 class _Child:
+    """A worker: one this control plane started (``proc``), or one it re-adopted (``proc`` None)."""
     eid: str
-    proc: subprocess.Popen
+    proc: subprocess.Popen | None
+    pid: int = 0
     started: float = field(default_factory=time.monotonic)
     stop_deadline: float | None = None
     log_path: str = ""
+    started_at: float | None = None  # the experiment's claim time (wall clock), to tell a recycled pid
+
+    def __post_init__(self) -> None:
+        if self.proc is not None:
+            self.pid = self.proc.pid
+
+    @property
+    def adopted(self) -> bool:
+        return self.proc is None
+
+    def alive(self) -> bool:
+        if self.proc is not None:
+            return self.proc.poll() is None
+        return _is_our_worker(self.pid, self.eid, self.started_at)
+
+    def returncode(self) -> int | None:
+        return None if self.proc is None else self.proc.returncode
+
+    def signal(self, sig: int) -> None:
+        try:
+            if self.proc is not None:
+                self.proc.send_signal(sig)
+            elif _is_our_worker(self.pid, self.eid, self.started_at):
+                os.kill(self.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
 
 
-def _is_our_worker(pid: int, eid: str) -> bool:
+def _is_our_worker(pid: int, eid: str, not_before: float | None = None) -> bool:
+    """``pid`` is a live (not zombie) worker process of experiment ``eid`` and, when ``not_before``
+    (the experiment's claim time) is given, started after it: so a recycled pid is never taken for it."""
     import psutil
 
     try:
-        cmd = psutil.Process(pid).cmdline()
+        p = psutil.Process(pid)
+        if p.status() == psutil.STATUS_ZOMBIE:
+            return False
+        cmd = p.cmdline()
+        created = p.create_time()
     except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+        return False
+    if not_before is not None and created < not_before - 2.0:
         return False
     return any(WORKER_MODULE in c for c in cmd) and eid in cmd
 
@@ -104,18 +146,21 @@ class Launcher:
         with self._lock:
             kids = list(self.children.values())
         for ch in kids:
-            try:
-                ch.proc.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
+            ch.signal(signal.SIGTERM)
         deadline = time.monotonic() + grace_s
         for ch in kids:
-            try:
-                ch.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                _kill_group(ch.proc.pid)
-                ch.proc.wait(timeout=5)
-            _kill_group(ch.proc.pid)  # anything the worker left in its group
+            if ch.proc is not None:
+                try:
+                    ch.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    _kill_group(ch.pid)
+                    ch.proc.wait(timeout=5)
+                _kill_group(ch.pid)  # anything the worker left in its group
+            else:  # a re-adopted worker is not our child: poll it
+                while ch.alive() and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                if ch.alive():
+                    _kill_group(ch.pid)
             try:
                 self._kill_marked(only=ch.eid)
             except Exception:
@@ -125,18 +170,27 @@ class Launcher:
             self.children.clear()
 
     # -- recovery ------------------------------------------------------------------------------
-    def recover(self) -> list[str]:
-        """Mark experiments left ``running`` by a dead control plane ``interrupted``; kill their processes."""
-        orphans = self.store.experiments_with_status(["running"])
-        for exp in orphans:
-            pid = exp.get("pid")
-            if pid and _is_our_worker(pid, exp["id"]):
-                log.warning("killing leftover worker %s (pid %s)", exp["id"], pid)
-                _kill_group(pid)
-            self.store.finish(exp["id"], "interrupted", error="the control plane stopped while this experiment ran",
-                              note="recovered on restart")
+    def recover(self) -> tuple[list[str], list[str]]:
+        """Experiments left ``running`` by a dead control plane: re-adopt those whose worker still
+        runs, mark the others ``interrupted`` and kill what is left of them. Returns (adopted, interrupted)."""
+        adopted, lost = [], []
+        for exp in self.store.experiments_with_status(["running"]):
+            eid, pid = exp["id"], exp.get("pid")
+            if pid and _is_our_worker(pid, eid, exp.get("started_at")):
+                log.warning("re-adopting worker of %s (pid %s)", eid, pid)
+                with self._lock:
+                    self.children[eid] = _Child(eid, None, pid=pid, started_at=exp.get("started_at"),
+                                                log_path=str(self.settings.data_dir / eid / "worker.log"))
+                self.store.note(eid, f"re-adopted by the restarted control plane (worker pid {pid})")
+                adopted.append(eid)
+                continue
+            # The worker may have finished between the read above and now: finish() only moves 'running'.
+            if self.store.finish(eid, "interrupted", note="recovered on restart",
+                                 error="its worker died while the control plane was down" if pid else
+                                 "the control plane died before its worker started"):
+                lost.append(eid)
         self._kill_marked()
-        return [e["id"] for e in orphans]
+        return adopted, lost
 
     def _kill_marked(self, only: str | None = None) -> int:
         """Kill leftover processes carrying this store's run marker (all, or experiment ``only``'s);
@@ -160,7 +214,7 @@ class Launcher:
                     continue
                 with self._lock:
                     ch = self.children.get(eid)
-                if ch is not None and ch.proc.poll() is None:
+                if ch is not None and ch.alive():
                     continue
                 log.warning("killing leftover process %s of experiment %s", p.pid, eid)
                 try:
@@ -224,10 +278,12 @@ class Launcher:
 
     def _reap(self) -> None:
         with self._lock:
-            done = [(eid, ch) for eid, ch in self.children.items() if ch.proc.poll() is not None]
+            kids = list(self.children.items())
+        done = [(eid, ch) for eid, ch in kids if not ch.alive()]
         for eid, ch in done:
-            rc = ch.proc.returncode
-            _kill_group(ch.proc.pid)  # nothing of the run outlives its worker
+            rc = ch.returncode()
+            if not ch.adopted:  # (a re-adopted worker's pid may be recycled once it is gone: not its group)
+                _kill_group(ch.pid)  # nothing of the run outlives its worker
             try:
                 self._kill_marked(only=eid)
             except Exception:
@@ -236,6 +292,12 @@ class Launcher:
             if exp is not None and exp["status"] == "running":
                 if exp["stop_requested"]:
                     self.store.finish(eid, "stopped", note=f"worker exited ({rc})")
+                elif rc is None or rc < 0:  # killed by a signal (or a re-adopted worker, whose code we cannot know)
+                    how = f"killed by {signal.Signals(-rc).name}" if rc is not None and -rc in \
+                        signal.valid_signals() else "died"
+                    self.store.finish(eid, "interrupted", note="worker died",
+                                      error=f"its worker (pid {ch.pid}) {how} during the run; "
+                                            f"what it recorded up to then is kept")
                 else:
                     tail = _tail(ch.log_path)
                     self.store.finish(eid, "failed", error=f"worker exited with code {rc}" + (f": {tail}" if tail else ""))
@@ -248,9 +310,9 @@ class Launcher:
         with self._lock:
             kids = list(self.children.values())
         for ch in kids:
-            if ch.stop_deadline is not None and now > ch.stop_deadline and ch.proc.poll() is None:
+            if ch.stop_deadline is not None and now > ch.stop_deadline and ch.alive():
                 log.warning("worker %s ignored the stop request; killing its process group", ch.eid)
-                _kill_group(ch.proc.pid)
+                _kill_group(ch.pid)
 
     def stop(self, eid: str) -> None:
         """Signal a running worker (the store already has ``stop_requested``)."""
@@ -260,10 +322,7 @@ class Launcher:
             return
         if ch.stop_deadline is None:
             ch.stop_deadline = time.monotonic() + self.settings.stop_grace_s
-        try:
-            ch.proc.send_signal(signal.SIGTERM)
-        except ProcessLookupError:
-            pass
+        ch.signal(signal.SIGTERM)
         self._wake.set()
 
     def running(self) -> list[str]:

@@ -323,6 +323,13 @@ class Store:
                 c.execute(insert(transitions).values(experiment_id=eid, at=now, status=status, note=note))
         return bool(n)
 
+    def note(self, eid: str, note: str) -> None:
+        """Append a note to the experiment's audit trail (its status unchanged), e.g. a re-adoption."""
+        with self._write() as c:
+            st = c.execute(select(experiments.c.status).where(experiments.c.id == eid)).scalar()
+            if st is not None:
+                c.execute(insert(transitions).values(experiment_id=eid, at=time.time(), status=st, note=note))
+
     def claim_next(self) -> str | None:
         """Move the oldest queued experiment to ``running``; its id, or None."""
         with self._read() as c:  # the common case (nothing queued) needs no write lock

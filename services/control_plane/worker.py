@@ -6,8 +6,10 @@ progress to the store as it happens, then the final status and summary. Its file
 ``<data-dir>/<id>/`` (``config.json``, ``recording.mcap``, ``summary.json``, ``worker.log``).
 
 It stops cleanly on SIGTERM (status ``stopped`` when a stop was requested through the API,
-``interrupted`` otherwise) and on its own when its parent, the control plane, goes away
-(``interrupted``), so a killed control plane leaves no worker behind.
+``interrupted`` otherwise) and when the store says a stop was requested. When its parent, the
+control plane, dies, the worker carries on: the run is bounded by its step count, it records
+every step as before and its final status and summary at the end, and a restarted control plane
+re-adopts it (see :mod:`.runner`). It never depends on the control plane being there.
 """
 from __future__ import annotations
 
@@ -26,7 +28,6 @@ import numpy as np
 from services.control_plane.store import Store
 
 ENV_MARKER = "CDC_CP_RUN"  # "<store key>:<experiment id>", inherited by every process of the run
-ENV_NO_WATCHDOG = "CDC_CP_NO_WATCHDOG"  # tests only: do not exit when the parent dies
 ENV_DB_URL = "CDC_CP_DB_URL"  # the store's URL (kept out of argv: it may carry a password)
 
 
@@ -48,13 +49,16 @@ class Worker:
         signal.signal(signal.SIGINT, lambda *_: self.stop.set())
 
     def watchdog(self, ppid: int) -> None:
-        watch_parent = not os.environ.get(ENV_NO_WATCHDOG)
+        """Polls the store for a stop request (the API's stop reaches a re-adopted worker this way too,
+        besides SIGTERM) and notes in the store when the control plane that started it went away."""
         last_db = 0.0
         while not self.stop.is_set():
-            if watch_parent and os.getppid() != ppid:
-                self.parent_gone = True
-                self.stop.set()
-                break
+            if not self.parent_gone and os.getppid() != ppid:
+                self.parent_gone = True  # the control plane died: keep running, the run is bounded
+                try:
+                    self.store.note(self.eid, "control plane gone; the worker runs on")
+                except Exception:
+                    pass
             now = time.monotonic()
             if now - last_db > 1.0:
                 last_db = now
@@ -114,7 +118,7 @@ class Worker:
         else:
             summary = self._run_service(cfg)
         if self.stop.is_set() and not summary.get("_completed_all"):
-            status = "stopped" if self.store.stop_requested(self.eid) and not self.parent_gone else "interrupted"
+            status = "stopped" if self.store.stop_requested(self.eid) else "interrupted"
         else:
             status = "completed"
         summary.pop("_completed_all", None)
@@ -122,11 +126,10 @@ class Worker:
             summary = None
         else:
             (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-        note = "parent gone" if self.parent_gone else None
+        note = "finished without its control plane" if self.parent_gone else None
         error = self.stop_error
         if status == "interrupted":
-            error = ("the control plane went away during the run" if self.parent_gone
-                     else "the control plane shut down during the run")
+            error = "ended by SIGTERM during the run (the control plane shutting down)"
         self.store.finish(self.eid, status, summary=summary, note=note, error=error)
         return 0
 
