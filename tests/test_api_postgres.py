@@ -3,9 +3,10 @@ directory, loopback only, a free port, password auth; stopped and deleted at the
 control planes (``ServerProcess``: uvicorn on a free port) on ``postgresql+psycopg://``. An
 experiment's life cycle, a sweep, a restart on the same database, one control plane per database.
 
-Skips when the PostgreSQL server binaries (``initdb``, ``pg_ctl``; ``$CDC_PG_BINDIR``,
-``pg_config --bindir``, ``/usr/lib/postgresql/*/bin`` or ``$PATH``) or the driver (``psycopg``,
-in the ``test`` extra) are missing. As root the server runs as the ``postgres`` user (initdb
+Needs the PostgreSQL server binaries (``initdb``, ``pg_ctl``; ``$CDC_PG_BINDIR``,
+``pg_config --bindir``, ``/usr/lib/postgresql/*/bin`` or ``$PATH``; ``make setup`` installs them where apt
+exists) and the driver (``psycopg``, in the ``test`` extra): missing, the tests fail where apt exists or
+``$CDC_REQUIRE_POSTGRES`` is set, and skip with the reason elsewhere. As root the server runs as the ``postgres`` user (initdb
 refuses root)."""
 from __future__ import annotations
 
@@ -129,21 +130,32 @@ class ThrowawayPostgres:
             shutil.rmtree(self.dir, ignore_errors=True)
 
 
+def _unavailable(why: str):
+    """Where ``make setup`` installs the server (apt exists) or ``$CDC_REQUIRE_POSTGRES`` is set, a
+    missing PostgreSQL is a failure; elsewhere a skip that says why (printed by ``-rs``)."""
+    if shutil.which("apt-get") or os.environ.get("CDC_REQUIRE_POSTGRES"):
+        pytest.fail(f"PostgreSQL tests cannot run: {why} (`make setup` installs the server where apt exists)")
+    pytest.skip(why)
+
+
 @pytest.fixture(scope="module")
 def pg():
-    pytest.importorskip("psycopg", reason="the PostgreSQL driver psycopg is not installed (pip install "
-                                          "'psycopg[binary]', part of the test extra)")
+    try:
+        import psycopg  # noqa: F401
+    except ImportError:
+        _unavailable("the PostgreSQL driver psycopg is not installed (pip install 'psycopg[binary]', part of the "
+                     "test extra)")
     bindir = _pg_bindir()
     if bindir is None:
-        pytest.skip("PostgreSQL server binaries (initdb, pg_ctl, postgres) not found; set $CDC_PG_BINDIR")
+        _unavailable("PostgreSQL server binaries (initdb, pg_ctl, postgres) not found; set $CDC_PG_BINDIR")
     run_as = None
     if os.geteuid() == 0:  # initdb refuses to run as root
         try:
             pwd.getpwnam("postgres")
         except KeyError:
-            pytest.skip("running as root and there is no 'postgres' user to run the PostgreSQL server as")
+            _unavailable("running as root and there is no 'postgres' user to run the PostgreSQL server as")
         if not shutil.which("runuser"):
-            pytest.skip("running as root and runuser (util-linux) is missing")
+            _unavailable("running as root and runuser (util-linux) is missing")
         run_as = "postgres"
     srv = ThrowawayPostgres(bindir, run_as)
     try:
