@@ -113,6 +113,12 @@ def _entity(eid: str, ts: str, **prims: list[str]) -> str:
 
 
 _LINK_C = [_color(c) for c in LINK_COLORS]
+# Primitives as text templates around a cell centre "{col}.5", "{height - 1 - row}.5" (integer
+# formatting: a 256-agent scene builds in well under a millisecond, off the step's critical path).
+_AT = '{"pose":{"position":{"x":'
+_ROBOT_TAIL = [f',"z":0.4}},"orientation":{_Q}}},"size":{{"x":0.8,"y":0.8,"z":0.8}},"color":{c}}}' for c in _LINK_C]
+_GOAL_TAIL = (f',"z":0.025}},"orientation":{_Q}}},"size":{{"x":0.4,"y":0.4,"z":0.05}},'
+              f'"color":{_color(GOAL_COLOR)}}}')
 
 
 def scene_message(height: int, positions_rc, goals_rc, states: np.ndarray, ap_rc: tuple[int, int] | None,
@@ -120,14 +126,10 @@ def scene_message(height: int, positions_rc, goals_rc, states: np.ndarray, ap_rc
     """One step as a ``foxglove.SceneUpdate`` (JSON). Every message holds the whole scene (same
     entity ids each step), so a player that seeks shows the right frame from one message."""
     ts = _time(ts_ns)
-    xy = [(c + 0.5, height - r - 0.5) for r, c in positions_rc]
-    robot_size = '{"x":0.8,"y":0.8,"z":0.8}'
-    robots = [f'{{"pose":{_pose(x, y, 0.4)},"size":{robot_size},"color":{_LINK_C[s]}}}'
-              for (x, y), s in zip(xy, states.tolist())]
-    goal_size = '{"x":0.4,"y":0.4,"z":0.05}'
-    goal_c = _color(GOAL_COLOR)
-    goals = [f'{{"pose":{_pose(c + 0.5, height - r - 0.5, 0.025)},"size":{goal_size},"color":{goal_c}}}'
-             for r, c in goals_rc]
+    top = height - 1
+    st = states.tolist()
+    robots = [f'{_AT}{c}.5,"y":{top - r}.5{_ROBOT_TAIL[k]}' for (r, c), k in zip(positions_rc, st)]
+    goals = [f'{_AT}{c}.5,"y":{top - r}.5{_GOAL_TAIL}' for r, c in goals_rc]
     entities = [_entity("goals", ts, cubes=goals), _entity("robots", ts, spheres=robots)]
     label_y = height + 1.0
     if ap_rc is not None:
@@ -135,10 +137,11 @@ def scene_message(height: int, positions_rc, goals_rc, states: np.ndarray, ap_rc
         ap = f'{{"pose":{_pose(ax, ay, 0.75)},"size":{{"x":0.6,"y":0.6,"z":1.5}},"bottom_scale":1,"top_scale":0.3,' \
              f'"color":{_color(AP_COLOR)}}}'
         pts, cols = [], []
-        for (x, y), s in zip(xy, states.tolist()):
-            if s not in (LOCAL, IDLE):
-                pts += [f'{{"x":{ax},"y":{ay},"z":1.5}}', f'{{"x":{x},"y":{y},"z":0.4}}']
-                cols += [_LINK_C[s], _LINK_C[s]]
+        apt = f'{{"x":{ax},"y":{ay},"z":1.5}}'
+        for (r, c), k in zip(positions_rc, st):
+            if k != IDLE and k != LOCAL:
+                pts += [apt, f'{{"x":{c}.5,"y":{top - r}.5,"z":0.4}}']
+                cols += [_LINK_C[k], _LINK_C[k]]
         line = (f'{{"type":2,"pose":{_pose(0, 0, 0)},"thickness":0.06,"scale_invariant":false,'
                 f'"points":[{",".join(pts)}],"color":{_LINK_C[IDLE]},"colors":[{",".join(cols)}],"indices":[]}}')
         entities.append(_entity("access-point", ts, cylinders=[ap]))
