@@ -47,6 +47,8 @@ class LocalAStar:
     name = "local-astar"
     sample = False
     hidden = None
+    occupancy_penalty = True  # prefer a free progress cell among equally short ones
+    deadlock_escape = True  # sidestep after STUCK_STEPS failed moves
 
     def reset(self, grid: Grid, agent_ids: np.ndarray, cache: FieldCache, seed: int) -> None:
         self.grid = grid
@@ -85,12 +87,12 @@ class LocalAStar:
         d = self._dist.take(moves + offs)  # each move's distance to go (UNREACHABLE if blocked)
         f = obs.fov.shape
         occupied = obs.fov.reshape(n, f[1] * f[2] * f[3]).take(_centre_cross(f[-1]), axis=1) > 0
-        d += _STAY_VEC + _PENALTY_VEC * occupied  # waiting costs STAY_COST; the centre is never "occupied"
+        d += _STAY_VEC + _PENALTY_VEC * occupied if self.occupancy_penalty else _STAY_VEC  # the centre is never "occupied"
         # Deadlock escape from the robot's own history.
         same = (obs.positions == self._last_pos) & self._last_move
         self._stuck += 1
         self._stuck *= same
-        if self._stuck.max(initial=0) >= STUCK_STEPS:  # (the draw is keyed: skipping it when nobody is stuck changes nothing)
+        if self.deadlock_escape and self._stuck.max(initial=0) >= STUCK_STEPS:  # (the draw is keyed: skipping it when nobody is stuck changes nothing)
             stuck = self._stuck >= STUCK_STEPS
             u = keyed_uniforms(self._seed, EDGE_ESCAPE, obs.t, obs.agent_ids, 5)
             escape = stuck & (u[:, 0] < ESCAPE_P)
@@ -108,3 +110,13 @@ class LocalAStar:
         self._last_move = np.where(obs.mask, logits, -np.inf).argmax(axis=1) != 0
         self._last_pos = obs.positions.copy()
         return logits
+
+
+class AStarPlain(LocalAStar):
+    """``astar-plain``: the paper's local A* baseline exactly: the next move along the
+    precomputed shortest path (first best move in action order), no occupancy penalty, no
+    deadlock escape. ``local-astar`` is the stronger baseline built on it."""
+
+    name = "astar-plain"
+    occupancy_penalty = False
+    deadlock_escape = False

@@ -18,6 +18,7 @@ GROUPS = [
     "services.cli.service",
     "services.cli.router",
     "services.cli.recording",
+    "services.cli.train",
 ]
 
 

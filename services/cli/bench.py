@@ -12,11 +12,12 @@ FAMILIES = [
     ("services.cli.bench_planners", "add_bench_planners"),
     ("services.cli.bench_service", "add_bench_service"),
     ("services.cli.bench_api", "add_bench_api"),
+    ("services.cli.bench_local", "add_bench_local"),
 ]
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks (sim, radio, pibt, odrm, service, api)")
+    p = sub.add_parser("bench", help="benchmarks (sim, radio, pibt, odrm, service, api, local)")
     bsub = p.add_subparsers(dest="bench", metavar="BENCH")
     bsub.required = True
     for mod, fn in FAMILIES:  # every family exists: a missing module or function is an error

@@ -1,0 +1,127 @@
+"""The on-board CNN-GRU policy of the paper's "Local Policy" section, in torch.
+
+Inputs per agent (``services.mapf.controller.Observation``): the 3x7x7 FOV (obstacles, agents,
+guide), the relative goal vector and the normalised coordinates. The network::
+
+    fov (3,7,7) -> conv 3x3 (16, pad 1) -> ReLU -> conv 3x3 (32) -> ReLU -> conv 3x3 (32) -> ReLU
+                -> flatten (32*3*3) ++ goal_vec (2) ++ coords (2) -> linear 128 -> ReLU
+                -> GRUCell(128, d_h = 128) -> h_t
+    h_t -> policy head (5 logits, illegal actions masked before the softmax: eq. 3)
+    h_t -> value head (1)
+
+:func:`export_npz` writes every tensor under the names ``edge_agent.gru_net`` reads; the NumPy
+forward pass there must equal :meth:`LocalNet.step` to 1e-5 (tested).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+N_ACTIONS = 5
+FORMAT = "cdc-local-gru/1"
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    fov: int = 7
+    c1: int = 16
+    c2: int = 32
+    c3: int = 32
+    fc: int = 128
+    d_h: int = 128
+    recurrent: bool = True  # False: the feed-forward ablation (the GRU replaced by a linear+tanh layer)
+
+
+class LocalNet(nn.Module):
+    def __init__(self, cfg: NetConfig = NetConfig()):
+        super().__init__()
+        self.cfg = cfg
+        f = cfg.fov
+        if f < 5:
+            raise ValueError(f"fov: the network needs a FOV of at least 5, got {f}")
+        self.conv1 = nn.Conv2d(3, cfg.c1, 3, padding=1)
+        self.conv2 = nn.Conv2d(cfg.c1, cfg.c2, 3)
+        self.conv3 = nn.Conv2d(cfg.c2, cfg.c3, 3)
+        flat = cfg.c3 * (f - 4) * (f - 4)
+        self.fc = nn.Linear(flat + 4, cfg.fc)
+        if cfg.recurrent:
+            self.gru = nn.GRUCell(cfg.fc, cfg.d_h)
+        else:
+            self.ff = nn.Linear(cfg.fc, cfg.d_h)
+        self.pi = nn.Linear(cfg.d_h, N_ACTIONS)
+        self.v = nn.Linear(cfg.d_h, 1)
+
+    def encode(self, fov: torch.Tensor, goal_vec: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+        x = torch.relu(self.conv1(fov))
+        x = torch.relu(self.conv2(x))
+        x = torch.relu(self.conv3(x))
+        x = torch.cat([x.flatten(1), goal_vec, coords], dim=1)
+        return torch.relu(self.fc(x))
+
+    def core(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        if self.cfg.recurrent:
+            return self.gru(x, h)
+        return torch.tanh(self.ff(x))
+
+    def step(self, fov, goal_vec, coords, h):
+        """One step for a batch of agents -> (logits (B,5), value (B,), h_t (B,d_h)). Unmasked."""
+        h = self.core(self.encode(fov, goal_vec, coords), h)
+        return self.pi(h), self.v(h).squeeze(-1), h
+
+    def unroll(self, fov, goal_vec, coords, h0, starts=None):
+        """A (T, B, ...) sequence from h0 (B, d_h). ``starts`` (T, B) bool resets h to zero before
+        the step where a robot restarts. -> logits (T,B,5), values (T,B), h_T."""
+        t_len, b = fov.shape[:2]
+        x = self.encode(fov.flatten(0, 1), goal_vec.flatten(0, 1), coords.flatten(0, 1)).view(t_len, b, -1)
+        h = h0
+        hs = []
+        for t in range(t_len):
+            if starts is not None:
+                h = h * (~starts[t]).unsqueeze(-1).to(h.dtype)
+            h = self.core(x[t], h)
+            hs.append(h)
+        hs = torch.stack(hs)
+        return self.pi(hs), self.v(hs).squeeze(-1), h
+
+    def zero_state(self, b: int) -> torch.Tensor:
+        return torch.zeros(b, self.cfg.d_h)
+
+
+def masked_logits(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Illegal actions at -inf before the softmax (the paper's eq. 3); stay is always legal."""
+    return logits.masked_fill(~mask, float("-inf"))
+
+
+def count(net: LocalNet) -> tuple[int, int]:
+    """(parameters, multiply-adds per agent-step)."""
+    c = net.cfg
+    f = c.fov
+    params = sum(p.numel() for p in net.parameters())
+    macs = f * f * c.c1 * 3 * 9 + (f - 2) ** 2 * c.c2 * c.c1 * 9 + (f - 4) ** 2 * c.c3 * c.c2 * 9
+    macs += (c.c3 * (f - 4) ** 2 + 4) * c.fc
+    macs += (3 * c.fc * c.d_h + 3 * c.d_h * c.d_h) if c.recurrent else c.fc * c.d_h
+    macs += c.d_h * (N_ACTIONS + 1)
+    return params, macs
+
+
+def export_npz(net: LocalNet, path: str, meta: dict | None = None) -> None:
+    """Every weight as float32 under a fixed name, plus the config and ``meta`` (command, seed,
+    wall time, training stage) as a JSON string."""
+    arrays = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in net.state_dict().items()}
+    info = {"format": FORMAT, "config": asdict(net.cfg), "meta": meta or {}}
+    np.savez_compressed(path, __info__=np.array(json.dumps(info)), **arrays)
+
+
+def load_npz(path: str) -> LocalNet:
+    """A torch network from an exported ``.npz`` (the inverse of :func:`export_npz`)."""
+    with np.load(path, allow_pickle=False) as z:
+        info = json.loads(str(z["__info__"]))
+        cfg = NetConfig(**info["config"])
+        net = LocalNet(cfg)
+        state = {k: torch.from_numpy(z[k]) for k in net.state_dict()}
+    net.load_state_dict(state)
+    return net

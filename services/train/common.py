@@ -1,0 +1,139 @@
+"""What the local-policy training stages share.
+
+- :func:`expert_actions`: the expert's action for every agent of a live env (a perfect channel:
+  the expert sees every true position, as ``cdc expert`` records it);
+- :class:`Cell`: one (map, N) training or evaluation cell;
+- :func:`evaluate`: TNCT of exported weights through the product's own batch runner
+  (``BatchRun`` with the ``local-gru`` controller), so what training reports is what ``cdc run``
+  measures;
+- :class:`Log`: the CSV log and the training-curve plot (PNG and SVG).
+"""
+from __future__ import annotations
+
+import csv
+import os
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.mapf.controller import CloudView, select_actions
+from services.mapf.grid import Grid
+from services.mapf.heuristics import DistanceCache
+from services.mapf.maps import resolve_map
+
+EXPERTS = {"odrm": "odrm-astar", "pibt": "pibt"}
+
+
+def seed_everything(seed: int, threads: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    torch.set_num_threads(max(1, int(threads)))
+    torch.use_deterministic_algorithms(True)
+
+
+@dataclass(frozen=True)
+class Cell:
+    map: str
+    agents: int
+
+    def grid(self, maps_dir: str | None) -> Grid:
+        return resolve_map(self.map, maps_dir)
+
+
+def parse_cells(maps: tuple[str, ...], agents: tuple[int, ...]) -> list[Cell]:
+    return [Cell(m, int(n)) for m in maps for n in agents]
+
+
+class Expert:
+    """A cloud planner that sees everything, for labels: ``odrm`` (ODrM* + A*) or ``pibt``."""
+
+    def __init__(self, kind: str, grid: Grid, agents: int, cache: DistanceCache, seed: int, tau_ms: float = 20.0):
+        from services.runner.controllers import CONTROLLERS
+
+        if kind not in EXPERTS:
+            raise ValueError(f"expert: must be one of {', '.join(EXPERTS)}, got {kind!r}")
+        self.planner = CONTROLLERS[EXPERTS[kind]].make_cloud(tau_ms=tau_ms)
+        self.planner.reset(grid, agents, cache, seed)
+        self.everyone = np.ones(agents, bool)
+
+    def actions(self, t: int, obs) -> np.ndarray:
+        view = CloudView(t, obs.positions.copy(), np.full(len(self.everyone), t, np.int64), obs.goals.copy(),
+                         self.everyone.copy(), self.everyone.copy())
+        return select_actions(self.planner.plan(view), obs.mask, False)
+
+
+def evaluate(weights: str, cells: list[Cell], seeds: list[int], maps_dir: str | None, steps: int = 128,
+             controller: str = "local-gru") -> dict:
+    """Mean TNCT per cell of ``weights`` run as ``controller`` by ``BatchRun`` (stochastic kernel on)."""
+    from services.runner.batch import BatchRun
+    from services.runner.config import RunConfig
+
+    key = "CDC_LOCAL_GRU_NOIL_WEIGHTS" if controller == "local-gru-noil" else "CDC_LOCAL_GRU_WEIGHTS"
+    old = os.environ.get(key)
+    os.environ[key] = str(weights)
+    try:
+        out = {}
+        for c in cells:
+            t = [BatchRun(RunConfig(map=c.map, agents=c.agents, steps=steps, seed=s, controller=controller,
+                                    maps_dir=maps_dir)).run()["tnct"] for s in seeds]
+            out[f"{c.map}/{c.agents}"] = float(np.mean(t))
+        return out
+    finally:
+        if old is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = old
+
+
+class Log:
+    """Appends rows to ``log.csv`` (a header from the first row's keys) and redraws the curve."""
+
+    def __init__(self, out: Path, resume: bool):
+        self.path = out / "log.csv"
+        self.out = out
+        self.rows: list[dict] = []
+        if resume and self.path.exists():
+            with open(self.path) as f:
+                self.rows = [dict(r) for r in csv.DictReader(f)]
+        elif self.path.exists():
+            self.path.unlink()
+        self.t0 = time.perf_counter()
+
+    def write(self, row: dict) -> None:
+        new = not self.path.exists()
+        with open(self.path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        self.rows.append({k: str(v) for k, v in row.items()})
+
+    def plot(self, x: str, title: str) -> None:
+        """TNCT of the periodic evaluations over training: one line per eval cell (``eval/...``)."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        rows = [r for r in self.rows if any(k.startswith("eval/") and r.get(k) not in ("", None) for k in r)]
+        if not rows:
+            return
+        keys = [k for k in rows[-1] if k.startswith("eval/")]
+        fig, ax = plt.subplots(figsize=(4.8, 3.2), dpi=150)
+        for k in keys:
+            pts = [(float(r[x]), float(r[k])) for r in rows if r.get(k) not in ("", None)]
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", ms=3, label=k[5:])
+        ax.set_xlabel(x.replace("_", " "))
+        ax.set_ylabel("TNCT (128 steps)")
+        ax.set_title(title, fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+        fig.tight_layout()
+        for ext in ("png", "svg"):
+            fig.savefig(self.out / f"curve.{ext}")
+        plt.close(fig)
