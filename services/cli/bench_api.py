@@ -1,12 +1,22 @@
 """``cdc bench api``: control-plane read latency under load while an experiment runs.
 
 1,000 ``GET /experiments/{id}`` from 50 concurrent keep-alive clients on loopback while a
-service-mode experiment runs (batch mode where service mode is not installed); in service mode
-the round is repeated (0.5 s apart) until the experiment ends, so its whole run is under load. Pass when
-p99 <= 50 ms, no errors, and the experiment's deadline-miss rate is no worse than in the same
-experiment without the load (service mode; 1 percentage point of slack for noise). In batch mode
-there are no deadlines; the bench reports the step time before and during the load instead
-(informational: batch results do not depend on timing).
+service-mode experiment runs (batch mode where service mode is not installed), over two paths
+of the same endpoint, with the same answer:
+
+- the **fast path** (``GET /experiments/{id}``): the pure-ASGI middleware ``FastReads``
+  (``services/control_plane/app.py``) answers it from the store without FastAPI's routing,
+  dependency resolution or response validation — what the dashboard and clients poll;
+- the **FastAPI route** (``GET /experiments/{id}?via=route``): a query string makes the
+  middleware hand the request to FastAPI, so it goes through routing, dependencies and the
+  response model like every other endpoint.
+
+In service mode the rounds (one per path) are repeated (0.5 s apart) until the experiment ends,
+so its whole run is under load. Pass when the fast path's p99 <= 50 ms, neither path has errors,
+and the experiment's deadline-miss rate is no worse than in the same experiment without the load
+(service mode; 1 percentage point of slack for noise). The route's p99 is reported beside the
+target, not held to it. In batch mode there are no deadlines; the bench reports the step time
+before and during the load instead (informational: batch results do not depend on timing).
 """
 from __future__ import annotations
 
@@ -18,6 +28,7 @@ import time
 
 P99_LIMIT_MS = 50.0
 MISS_SLACK = 0.01
+ROUTE_QUERY = "?via=route"  # any query string: FastReads hands the request to FastAPI's route
 
 
 def add_bench_api(bench_subparsers) -> argparse.ArgumentParser:
@@ -120,29 +131,35 @@ def run_bench(args) -> dict:
         warm = 5 if mode == "service" else 300
         e = _wait(call, eid, lambda e: e["status"] == "running" and e["progress"]["t"] >= warm, 120, "start running")
         t_start = e["progress"]["t"]
-        load = run_load(base, f"/experiments/{eid}", args.requests, args.concurrency, preconnect=not args.cold)
+        fast_path, route_path = f"/experiments/{eid}", f"/experiments/{eid}{ROUTE_QUERY}"
+        load = run_load(base, fast_path, args.requests, args.concurrency, preconnect=not args.cold)
+        route = run_load(base, route_path, args.requests, args.concurrency, preconnect=not args.cold)
         _, e = call("GET", f"/experiments/{eid}")
         t_end = e["progress"]["t"]
-        out["load"] = load.summary()
+        out["load"] = dict(load.summary(), path="GET /experiments/{id} (fast path: FastReads, no FastAPI routing)")
+        out["load_route"] = dict(route.summary(), path="GET /experiments/{id}?via=route (the FastAPI route)")
         out["ran_during_load"] = e["status"] == "running" and t_end > t_start
         out["steps_during_load"] = [t_start, t_end]
         if mode == "service" and not args.once:
-            # keep the experiment under load to its end: repeat the round (after a pause)
-            total = load
+            # keep the experiment under load to its end: repeat the rounds (after a pause)
+            totals = {"fast": load, "route": route}
             rounds = 1
             while True:
                 time.sleep(args.pause)
                 _, e = call("GET", f"/experiments/{eid}")
                 if e["status"] != "running":
                     break
-                r = run_load(base, f"/experiments/{eid}", args.requests, args.concurrency, preconnect=not args.cold)
-                total.latencies_s += r.latencies_s
-                total.errors += r.errors
-                for k, v in r.statuses.items():
-                    total.statuses[k] = total.statuses.get(k, 0) + v
-                total.wall_s += r.wall_s
+                for key, path in (("fast", fast_path), ("route", route_path)):
+                    r = run_load(base, path, args.requests, args.concurrency, preconnect=not args.cold)
+                    total = totals[key]
+                    total.latencies_s += r.latencies_s
+                    total.errors += r.errors
+                    for k, v in r.statuses.items():
+                        total.statuses[k] = total.statuses.get(k, 0) + v
+                    total.wall_s += r.wall_s
                 rounds += 1
-            out["all_rounds"] = dict(total.summary(), rounds=rounds)
+            out["all_rounds"] = dict(totals["fast"].summary(), rounds=rounds)
+            out["all_rounds_route"] = dict(totals["route"].summary(), rounds=rounds)
         if mode == "batch":
             call("POST", f"/experiments/{eid}/stop")
             _wait(call, eid, lambda e: e["status"] not in ("queued", "running"), 60, "stop")
@@ -159,12 +176,14 @@ def run_bench(args) -> dict:
         lat = out["load"]["latency_ms"]
         checks = {"p99_le_50ms": lat["p99"] is not None and lat["p99"] <= P99_LIMIT_MS,
                   "no_errors": out["load"]["errors"] == 0 and out["load"]["requests"] == args.requests,
+                  "route_no_errors": out["load_route"]["errors"] == 0
+                  and out["load_route"]["requests"] == args.requests,
                   "experiment_ran_during_load": bool(out["ran_during_load"])}
         if "all_rounds" in out:
             a = out["all_rounds"]
             checks["all_rounds_p99_le_50ms"] = a["latency_ms"]["p99"] is not None and \
                 a["latency_ms"]["p99"] <= P99_LIMIT_MS
-            checks["all_rounds_no_errors"] = a["errors"] == 0
+            checks["all_rounds_no_errors"] = a["errors"] == 0 and out["all_rounds_route"]["errors"] == 0
         if mode == "service":
             b, l = baseline["deadline_miss_rate"], out["loaded"]["deadline_miss_rate"]
             checks["deadline_misses_no_worse"] = (b is not None and l is not None and l <= b + MISS_SLACK)
@@ -180,18 +199,29 @@ def run_bench(args) -> dict:
 
 def format_report(r: dict) -> str:
     lat = r["load"]["latency_ms"]
-    lines = [f"cdc bench api: {r['requests']} GET /experiments/{{id}} at {r['concurrency']} concurrent clients, "
-             f"{r['mode']}-mode experiment running",
+    rl = r["load_route"]["latency_ms"]
+    lines = [f"cdc bench api: {r['requests']} GET /experiments/{{id}} per path at {r['concurrency']} concurrent "
+             f"clients, {r['mode']}-mode experiment running",
+             "  fast path         GET /experiments/{id}: the pure-ASGI FastReads middleware, no FastAPI routing",
              f"  latency ms        p50 {lat['p50']}  p90 {lat['p90']}  p99 {lat['p99']}  max {lat['max']}  "
              f"(limit p99 <= {P99_LIMIT_MS:g})",
              f"  throughput        {r['load']['rps']} req/s  errors {r['load']['errors']}  statuses {r['load']['statuses']}",
+             "  FastAPI route     GET /experiments/{id}?via=route: routing, dependencies, response model",
+             f"  latency ms        p50 {rl['p50']}  p90 {rl['p90']}  p99 {rl['p99']}  max {rl['max']}  "
+             f"(reported beside the limit, not held to it)",
+             f"  throughput        {r['load_route']['rps']} req/s  errors {r['load_route']['errors']}  "
+             f"statuses {r['load_route']['statuses']}",
              f"  experiment        steps {r['steps_during_load'][0]}..{r['steps_during_load'][1]} during the load "
              f"(ran during load: {r['ran_during_load']})"]
     if "all_rounds" in r:
         a = r["all_rounds"]
         al = a["latency_ms"]
         lines.append(f"  whole run         {a['rounds']} rounds, {a['requests']} requests: p50 {al['p50']}  "
-                     f"p99 {al['p99']}  max {al['max']}  errors {a['errors']}")
+                     f"p99 {al['p99']}  max {al['max']}  errors {a['errors']}  (fast path)")
+        b = r["all_rounds_route"]
+        bl = b["latency_ms"]
+        lines.append(f"                    {b['requests']} requests: p50 {bl['p50']}  p99 {bl['p99']}  max {bl['max']}  "
+                     f"errors {b['errors']}  (FastAPI route)")
     if r["mode"] == "service":
         lines.append(f"  deadline misses   without load {r['baseline']['deadline_miss_rate']}  "
                      f"with load {r['loaded']['deadline_miss_rate']}")

@@ -94,6 +94,8 @@ class FastReads:
     It answers exactly what the FastAPI route (which stays, for the schema and as the fallback)
     would, without routing, dependency resolution or response validation: at 50 concurrent
     clients on a 2-core machine that is the difference between a p99 of ~100 ms and ~20 ms.
+    A request with a query string (the route takes none, so the answer is the same) goes through
+    FastAPI's routing: ``cdc bench api`` measures both paths.
     """
 
     def __init__(self, app):
@@ -102,7 +104,7 @@ class FastReads:
     async def __call__(self, scope, receive, send):
         if scope["type"] == "http" and scope["method"] == "GET":
             m = _EXP_PATH.match(scope["path"])
-            if m is not None:
+            if m is not None and not scope.get("query_string"):
                 from .routers.experiments import exp_json
 
                 cp = scope["app"].state.cp
