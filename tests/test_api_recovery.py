@@ -224,8 +224,6 @@ def test_worker_killed_run_is_interrupted(backend, mode):
     if mode == "service":
         from services.control_plane.configs import service_mode_available
 
-        if backend.name != "sqlite":
-            pytest.skip("service mode's worker kill runs on SQLite only (the store path is the same as batch's)")
         if not service_mode_available():
             pytest.skip("service mode (services/runner/service.py) is not installed")
         cfg = dict(SERVICE, steps=100_000)
