@@ -51,6 +51,7 @@ class ChannelLoop:
         self.edge_of = np.zeros(cfg.agents, np.int64)
         for k, r in enumerate(parts):
             self.edge_of[r.start:r.stop] = k
+        _warm(grid, cfg, hidden_dim, self.core.n)
         keys = self.keys
         for key in (keys.state, keys.ulb_all, keys.dltx, keys.control):
             node.subscribe(key)
@@ -60,7 +61,7 @@ class ChannelLoop:
         self.buffered: dict[tuple[str, int], list] = {}
         self.last_t = -1
         self.stats = {"steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0,
-                      "cloud_late_steps": 0, "late_steps": [],
+                      "cloud_late_steps": 0, "grants_late_steps": 0, "late_steps": [],
                       "exchanges": {"attempted": 0, "delivered": 0, "lost_fbl": 0, "lost_deadline": 0}}
 
     def run(self) -> dict:
@@ -119,6 +120,12 @@ class ChannelLoop:
             del self.buffered[key]
         ul_ids, ul_rbs = self.core.begin(t, np.asarray(st["pos"], np.int64))
         self.node.publish(self.keys.grants, "grants", t=t, ul_ids=ul_ids, ul_rbs=ul_rbs)
+        ul_deadline = self.timing.deadline_ns(t0, "ul")
+        if len(ul_ids) and ul_deadline is not None and time.time_ns() > ul_deadline:
+            # Grants after the UL deadline: the edges have already acted locally and send nothing.
+            # A missed step, counted (it used to pass as a step without any exchange).
+            self.stats["grants_late_steps"] += 1
+            self.stats["late_steps"].append(t)
         return t, t0, {int(k) for k in np.unique(self.edge_of[ul_ids])}
 
     def _uplink(self, t: int, t0: int, want: set[int]):
@@ -204,6 +211,22 @@ class ChannelLoop:
         self.node.publish(self.keys.metrics, "metrics", t=t, source="channel", grants=g, outcomes=o,
                           counts=counts["exchanges"])
         self.stats["steps"] += 1
+
+
+def _warm(grid: Grid, cfg, hidden_dim: int, n: int) -> None:
+    """One step of a throwaway core before announcing, so the scheduler's and the FOV kernels are
+    compiled (or loaded from numba's cache) for the argument types of a real step before step 0,
+    instead of against its first grant deadlines (cold: ~0.8 s, the first 7 steps of 100 ms
+    without any UL-DL exchange; warm cache: the first ~2). The real core's generator is untouched
+    (lockstep still equals batch mode)."""
+    from .core import ChannelCore
+
+    core = ChannelCore(grid, cfg, hidden_dim=hidden_dim)
+    pos = np.array(grid.free_cells[:n], np.int64)
+    pos.flags.writeable = False  # as decoded from the wire: numba compiles read-only arrays separately
+    ul_ids, _ = core.begin(0, pos)
+    core.uplink(0, {int(i): bytes(16) for i in ul_ids}, set())
+    core.downlink(0, None)
 
 
 class _Quit(Exception):

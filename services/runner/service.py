@@ -346,7 +346,8 @@ def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: Launch) -> dict:
     summary["deadline_breakdown"] = {"missing_intents": world["missing_intents"],
                                      "clock_slips": len(world.get("clock_slips", [])),
                                      "ul_late": int(ch.get("ul_late_steps", 0)),
-                                     "cloud_late": int(ch.get("cloud_late_steps", 0))}
+                                     "cloud_late": int(ch.get("cloud_late_steps", 0)),
+                                     "grants_late": int(ch.get("grants_late_steps", 0))}
     miss_steps = set(ch.get("late_steps", [])) | set(world.get("late_steps", []))
     summary["deadline_misses"] = max(summary["deadline_misses"], len(miss_steps))
     # Every intent an edge sent either arrived in time, arrived late, or is unaccounted for (a
