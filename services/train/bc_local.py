@@ -58,6 +58,7 @@ class BCConfig:
     threads: int = 1  # one thread: on a shared 2-core box two OpenMP threads spin and run ~50x slower (measured)
     out: str = "runs/train/local-bc"
     resume: bool = False
+    stop_after: int = -1  # stop after this round (-1: run every round); --resume continues from there
     tau_ms: float = 20.0
 
 
@@ -221,6 +222,8 @@ def train(cfg: BCConfig, progress: bool = True) -> dict:
         for k, v in pool.items():
             np.save(out / f"pool_{k}.npy", v)
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
+        if rnd == cfg.stop_after:
+            break
     return result
 
 

@@ -105,13 +105,18 @@ class Log:
         self.t0 = time.perf_counter()
 
     def write(self, row: dict) -> None:
-        new = not self.path.exists()
-        with open(self.path, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            if new:
-                w.writeheader()
-            w.writerow(row)
+        """Rows may gain columns (evaluations come every few rows): the file is rewritten with the
+        union of the columns, so every row stays aligned with the header."""
         self.rows.append({k: str(v) for k, v in row.items()})
+        cols: list[str] = []
+        for r in self.rows:
+            cols += [k for k in r if k not in cols]
+        tmp = self.path.with_suffix(".csv.part")
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=cols, restval="")
+            w.writeheader()
+            w.writerows(self.rows)
+        os.replace(tmp, self.path)
 
     def plot(self, x: str, title: str) -> None:
         """TNCT of the periodic evaluations over training: one line per eval cell (``eval/...``)."""
