@@ -210,6 +210,7 @@ def train(cfg: BCConfig, progress: bool = True) -> dict:
             if last:
                 row["val_acc"] = accuracy(net, val, cfg)
                 export_npz(net, str(out / "local-gru.npz"), meta=_meta(cfg, row))
+                export_npz(net, str(out / f"local-gru-round{rnd}.npz"), meta=_meta(cfg, row))  # BC-only = round 0
                 ev = evaluate(str(out / "local-gru.npz"), eval_cells, list(cfg.eval_seeds), cfg.maps_dir, cfg.steps)
                 row.update({f"eval/{k}": v for k, v in ev.items()})
             log.write(row)
