@@ -24,11 +24,14 @@ def subscriptions(keys) -> tuple[str, ...]:
     return (keys.goals, keys.ulrx, keys.control)
 
 
-def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, steps: int) -> dict:
+def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, steps: int,
+              hidden_dim: int = 0) -> dict:
+    """``hidden_dim``: d_h of the hidden states the edges upload (0: their controller has none);
+    the belief keeps the last delivered one per agent, as batch mode's link does."""
     keys = node.keys
     _warm(controller)
     controller.reset(grid, num_agents, DistanceCache(grid), seed)
-    belief = Belief(num_agents)
+    belief = Belief(num_agents, int(hidden_dim) or None)
     for key in subscriptions(keys):
         node.subscribe(key)
     node.declare(keys.dltx)

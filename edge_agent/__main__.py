@@ -33,7 +33,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
-    from services.bus.keys import Keys, parse_agent_range
+    from services.bus.keys import Keys, edge_partition, parse_agent_range
     from services.bus.node import Node
     from services.bus.session import BusConfig, open_session
     from services.bus.timing import StepTiming
@@ -46,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
         agents = parse_agent_range(args.agents)
         if agents.stop > int(cfg["agents"]):
             raise ValueError(f"--agents: {args.agents} outside 0-{int(cfg['agents']) - 1}")
+        # Every edge's agents (the world's split), so d2d knows which edge hosts a FOV peer.
+        parts = edge_partition(int(cfg["agents"]), int(cfg.get("edge_processes", 1)))
         grid = resolve_map(cfg["map"], cfg.get("maps_dir"))
         mod, cls = args.local.split(":")
         controller = getattr(importlib.import_module(mod), cls)()
@@ -67,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     gc.freeze()
     try:
         stats = run_edge(node, args.edge_index, agents, controller, grid, int(cfg["seed"]), timing,
-                         has_cloud=args.cloud_mode != "none", cloud_mode=args.cloud_mode)
+                         has_cloud=args.cloud_mode != "none", cloud_mode=args.cloud_mode, parts=parts)
     finally:
         try:
             node.publish(node.keys.metrics, "metrics", t=-1, source=f"edge/{args.edge_index}", final=True,

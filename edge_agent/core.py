@@ -4,8 +4,12 @@ Batch mode calls these for all agents at once; the edge process calls them for t
 hosts. Nothing here knows about the bus or about time.
 
 1. ``local_logits``: the on-board controller on the observations;
-2. ``ul_packets``: the UL packet of each agent holding a UL grant (the real bytes the bus will
-   carry; the FBL model charges for exactly these);
+2. ``d2d_hidden`` / ``d2d_needed`` / ``ul_packets``: the paper's short-range exchange and the UL.
+   A robot with recurrent state hears its FOV peers' h_t over d2d before the UL; the UL packet of
+   each agent holding a UL grant carries its own and its FOV peers' h_t (int8 on the air) beside
+   positions (the real bytes the bus will carry; the FBL model charges for exactly these).
+   Batch mode hears every peer (all agents are rows of one observation); an edge process hears
+   the peers hosted elsewhere from their edges' ``d2d`` messages;
 3. ``final_logits``: local logits combined with the cloud's DL where it arrived in time;
 4. ``select``: masked action selection with uniforms keyed by (seed, step, agent), so the
    result does not depend on how agents are split over processes.
@@ -23,23 +27,65 @@ def selection_uniforms(seed: int, obs: Observation) -> np.ndarray:
     return keyed_uniforms(seed, EDGE_SELECT, obs.t, obs.agent_ids, 1)[:, 0]
 
 
+def hidden_dim(controller) -> int:
+    """d_h of the recurrent state a controller uploads (0 without one). It sizes the channel's
+    scheduling and the cloud's belief, in both modes, from the edge controller actually run."""
+    return int(getattr(controller, "hidden_dim", 0) or 0)
+
+
+def d2d_hidden(controller, obs: Observation) -> np.ndarray | None:
+    """h_t of the observed agents in ``obs`` row order, after ``controller.act(obs)``: what their
+    UL packets carry and what FOV peers hear over d2d. None for a controller without recurrent
+    state (then nothing is exchanged and the UL carries no hidden payload)."""
+    rows = getattr(controller, "hidden_of_rows", None)
+    if rows is None or not hidden_dim(controller):
+        return None
+    return np.asarray(rows(obs), np.float32)
+
+
+def d2d_needed(obs: Observation, granted: np.ndarray) -> np.ndarray:
+    """Ids of the FOV peers of granted rows that are not rows of ``obs`` (hosted elsewhere): the
+    agents whose hidden states must be heard over d2d before the UL is sent (sorted, unique)."""
+    ks = np.flatnonzero(granted)
+    if len(ks) == 0:
+        return np.zeros(0, np.int64)
+    ptr = obs.peer_ptr
+    peers = np.concatenate([obs.peers[ptr[k]:ptr[k + 1]] for k in ks]).astype(np.int64)
+    return np.setdiff1d(peers, obs.agent_ids)
+
+
 def ul_packets(obs: Observation, granted: np.ndarray, hidden: np.ndarray | None, width: int,
-               hidden_of: dict[int, np.ndarray] | None = None) -> dict[int, bytes]:
-    """UL packet per granted row of ``obs``: sender position, FOV peers' ids and positions, and
-    the hidden states of sender and peers (from ``hidden`` for hosted agents and ``hidden_of``
-    for peers heard over d2d). ``granted`` is a bool mask over the rows."""
+               heard: dict[int, np.ndarray] | None = None) -> dict[int, bytes]:
+    """UL packet per granted row of ``obs``: sender position, FOV peers' ids and positions and,
+    when ``hidden`` (h_t of the rows of ``obs``, (n, d_h)) is given, the hidden states of sender
+    and peers. A peer's row comes from ``hidden`` when it is a row of ``obs`` (hosted here; in
+    batch mode every agent is), else from ``heard`` (agent id -> h_t heard over d2d); a peer not
+    heard gets zeros (a d2d miss, counted by the caller with :func:`d2d_needed`). ``granted`` is a
+    bool mask over the rows."""
     out: dict[int, bytes] = {}
-    for k in np.flatnonzero(granted):
+    ks = np.flatnonzero(granted)
+    if len(ks) == 0:
+        return out
+    row_of = None
+    if hidden is not None:
+        hidden = np.asarray(hidden, np.float32)
+        row_of = {int(a): k for k, a in enumerate(obs.agent_ids)}
+        zero = np.zeros(hidden.shape[1], np.float32)
+    for k in ks:
         a, b = obs.peer_ptr[k], obs.peer_ptr[k + 1]
         peer_ids = obs.peers[a:b]
         peer_pos = obs.peer_pos[a:b] if obs.peer_pos is not None else np.full(len(peer_ids), -1, np.int64)
         h = None
         if hidden is not None:
             rows = [hidden[k]]
-            for p in peer_ids:
-                rows.append(hidden_of[int(p)] if hidden_of is not None and int(p) in hidden_of
-                            else np.zeros_like(hidden[k]))
-            h = np.stack(rows).astype(np.float32)
+            for p in peer_ids.tolist():
+                r = row_of.get(p)
+                if r is not None:
+                    rows.append(hidden[r])
+                else:
+                    got = heard.get(p) if heard is not None else None
+                    rows.append(zero if got is None else got)
+            h = np.stack(rows).astype(np.float32, copy=False)
         p = int(obs.positions[k])
         out[int(obs.agent_ids[k])] = packets.encode_ul(obs.t, int(obs.agent_ids[k]), (p // width, p % width),
                                                        peer_ids, np.stack([peer_pos // width, peer_pos % width], 1),

@@ -1,16 +1,26 @@
 """The edge process: hosts one or more agents and runs their on-board loop each step.
 
-obs(t) -> local logits -> [wait for the step's grants -> UL packets for granted agents -> DL,
-if it arrives before the DL deadline] -> final logits -> intent. Everything it computes comes
-from :mod:`edge_agent.core`; this module only moves bytes and keeps time. NumPy only: torch is
-never imported here.
+obs(t) -> local logits [-> d2d: h_t to the edges hosting FOV peers] -> [wait for the step's
+grants -> (recurrent controllers) wait for the FOV peers' h_t hosted elsewhere, up to the d2d
+deadline -> UL packets for granted agents -> DL, if it arrives before the DL deadline] -> final
+logits -> intent. Everything it computes comes from :mod:`edge_agent.core`; this module only
+moves bytes and keeps time. NumPy only: torch is never imported here.
 
 The step is a small state machine advanced on zenoh's callback thread as messages arrive
-(``obs`` -> ``grants`` -> ``dl``), so a step costs no hand-over to another thread: with 64 edge
+(``obs`` -> ``grants`` [-> ``d2d``] -> ``dl``), so a step costs no hand-over to another thread: with 64 edge
 processes on two cores, each thread wake-up per message is what a fan-out's latency is made
 of. The main thread only keeps time: when a stage's deadline passes with its message still
 missing it closes the step with what it has (no grant: local action; no DL: local action,
 counted as a DL miss). A newer ``obs`` closes a step still open the same way.
+
+The d2d exchange (the paper's short-range broadcast among FOV peers), only for a controller with
+recurrent state and a cloud to upload to: right after its local logits an edge sends, to each
+other edge hosting a FOV peer of one of its agents, the h_t of those of its agents (``d2d/<that
+edge>``, float32, lossless; FOV membership is symmetric, so the receiver needs exactly what it
+gets). An edge whose granted agents have FOV peers hosted elsewhere waits for those edges' d2d
+messages of the step before sending its ULs: until the d2d deadline (peers still unheard then
+get zero rows, counted in ``d2d_missing``), in lockstep mode for every live edge it needs. The
+packets themselves come from :func:`edge_agent.core.ul_packets`, as in batch mode.
 """
 from __future__ import annotations
 
@@ -27,26 +37,45 @@ from services.mapf.fields import FieldCache
 from . import core
 
 IDLE_WAIT_S = 0.5
+LIVE_POLL_S = 0.05  # lockstep d2d wait: how often an edge re-checks which needed edges are alive
 
 
 class _Step:
-    __slots__ = ("t", "t0", "obs", "local", "compute", "stage", "deadline")
+    __slots__ = ("t", "t0", "obs", "local", "compute", "stage", "deadline", "hidden", "heard", "granted",
+                 "needed", "sources", "granted_ns")
 
-    def __init__(self, t, t0, obs, local, compute):
+    def __init__(self, t, t0, obs, local, compute, hidden=None):
         self.t, self.t0, self.obs, self.local, self.compute = t, t0, obs, local, compute
         self.stage = "local"
         self.deadline: int | None = None
+        self.hidden = hidden  # h_t of the hosted agents (obs rows), or None without recurrent state
+        self.heard: dict[int, tuple] = {}  # source edge -> (ids, hidden) heard over d2d this step
+        self.granted = None
+        self.needed = None  # ids of granted agents' FOV peers hosted elsewhere
+        self.sources: set[int] = set()  # the edges hosting them
+        self.granted_ns = 0
 
 
 class EdgeLoop:
     """One edge process's step logic (thread-safe; fed by :meth:`on_message`)."""
 
     def __init__(self, node: Node, edge_index: int, agent_ids: range, controller, grid: Grid, seed: int,
-                 timing: StepTiming, has_cloud: bool, cloud_mode: str):
+                 timing: StepTiming, has_cloud: bool, cloud_mode: str, parts: list[range] | None = None):
+        """``parts``: every edge's agents (``services.bus.keys.edge_partition``), for the d2d
+        exchange; None: this edge hosts every agent there is."""
         self.node, self.keys = node, node.keys
         self.edge_index, self.controller, self.grid, self.seed = edge_index, controller, grid, seed
         self.timing, self.has_cloud, self.cloud_mode = timing, has_cloud, cloud_mode
         self.hosted = set(range(agent_ids.start, agent_ids.stop))
+        # d2d only where there is a hidden state to hear and a UL to put it in.
+        self.d_h = core.hidden_dim(controller)
+        self.d2d = has_cloud and self.d_h > 0
+        parts = parts if parts is not None else [range(0, agent_ids.stop)]
+        self.n_edges = len(parts)
+        self.edge_of = np.full(max(r.stop for r in parts), -1, np.int64)
+        for k, r in enumerate(parts):
+            self.edge_of[r.start:r.stop] = k
+        self.d2d_buffered: dict[int, dict[int, tuple]] = {}  # t -> source edge -> (ids, hidden)
         self.cond = threading.Condition(threading.Lock())
         self.cur: _Step | None = None
         self.last_t = -1
@@ -56,6 +85,9 @@ class EdgeLoop:
         self.stats = {"steps": 0, "ul_sent": 0, "dl_applied": 0, "dl_late": 0, "dl_missing": 0, "compute_s": [],
                       "dl_latency_s": [], "obs_latency_s": [], "late_messages": 0,
                       "handler_cpu_s": 0.0}
+        if self.d2d:
+            self.stats.update({"d2d_sent": 0, "d2d_heard": 0, "d2d_needed": 0, "d2d_missing": 0, "d2d_late": 0,
+                               "d2d_bad": 0, "d2d_wait_s": []})
 
     # ------------------------------------------------------------ bus side (callback thread)
     def on_message(self, kind: str, msg: dict, recv_ns: int) -> None:
@@ -76,6 +108,8 @@ class EdgeLoop:
             t = int(msg.get("t", -1))
             if kind == "obs":
                 self._start(msg, t)
+            elif kind == "d2d":
+                self._on_d2d(msg, t)
             elif self.cur is not None and self.cur.t == t:
                 self._advance(kind, msg)
             elif t > self.last_t:
@@ -88,7 +122,7 @@ class EdgeLoop:
             self.stats["late_messages"] += 1
             return
         if self.cur is not None:  # a newer step began before this one closed
-            self._close_missing()
+            self._close_missing(newer=True)
         self.last_t = t
         for key in [key for key in self.buffered if key[1] < t]:
             del self.buffered[key]
@@ -97,7 +131,13 @@ class EdgeLoop:
         obs = msg["obs"]
         c0 = time.perf_counter()
         local = self.controller.act(obs)
-        st = _Step(t, t0, obs, local, time.perf_counter() - c0)
+        hidden = core.d2d_hidden(self.controller, obs) if self.d2d else None
+        st = _Step(t, t0, obs, local, time.perf_counter() - c0, hidden)
+        if hidden is not None:
+            self._send_d2d(st)
+            for old in [k for k in self.d2d_buffered if k < t]:
+                del self.d2d_buffered[old]
+            st.heard = self.d2d_buffered.pop(t, {})
         if not self.has_cloud:
             self._finish(st, local)
             return
@@ -110,6 +150,85 @@ class EdgeLoop:
         else:
             self.cond.notify()  # the time keeper picks up the new deadline
 
+    # ------------------------------------------------------------ d2d (the short-range exchange)
+    def _send_d2d(self, st: _Step) -> None:
+        """h_t of this edge's agents to each other edge hosting one of their FOV peers."""
+        obs = st.obs
+        if len(obs.peers) == 0:
+            return
+        row = np.repeat(np.arange(obs.n), np.diff(obs.peer_ptr))
+        dest = self.edge_of[np.asarray(obs.peers, np.int64)]
+        other = (dest >= 0) & (dest != self.edge_index)
+        if not other.any():
+            return
+        pairs = np.unique(dest[other] * obs.n + row[other])  # (edge, row), sorted by edge then row
+        edges, rows = pairs // obs.n, pairs % obs.n
+        for e in np.unique(edges).tolist():
+            r = rows[edges == e]
+            self.node.publish(self.keys.d2d(e), "d2d", t=st.t, edge=self.edge_index,
+                              ids=np.ascontiguousarray(obs.agent_ids[r], np.int64),
+                              hidden=np.ascontiguousarray(st.hidden[r], np.float32))
+            self.stats["d2d_sent"] += 1
+
+    def _on_d2d(self, msg: dict, t: int) -> None:
+        if not self.d2d:
+            return
+        try:
+            src = int(msg["edge"])
+            ids = np.asarray(msg["ids"], np.int64).reshape(-1)
+            hidden = np.asarray(msg["hidden"])
+            ok = (hidden.dtype == np.float32 and hidden.shape == (len(ids), self.d_h)
+                  and 0 <= src < self.n_edges and src != self.edge_index
+                  and bool(np.all((ids >= 0) & (ids < len(self.edge_of)))) and bool(np.all(self.edge_of[ids] == src)))
+        except (TypeError, ValueError, KeyError):
+            ok = False
+        if not ok:
+            self.stats["d2d_bad"] += 1
+            return
+        st = self.cur
+        if st is not None and st.t == t:
+            if st.stage in ("d2d", "grants"):
+                st.heard[src] = (ids, hidden)
+                if st.stage == "d2d" and self._d2d_complete(st):
+                    self._send_ul(st)
+            else:  # the UL already went out (or the step has no UL): too late to be used
+                self.stats["d2d_late"] += 1
+        elif t > self.last_t:  # before this step's observations: kept for it
+            self.d2d_buffered.setdefault(t, {})[src] = (ids, hidden)
+        else:
+            self.stats["d2d_late"] += 1
+
+    def _d2d_complete(self, st: _Step) -> bool:
+        """Every edge hosting a needed peer has been heard (lockstep: every such edge still alive)."""
+        missing = st.sources - set(st.heard)
+        if missing and self.timing.lockstep:
+            alive = self.node.alive()
+            missing = {e for e in missing if f"edge/{e}" in alive}
+        return not missing
+
+    def _send_ul(self, st: _Step) -> None:
+        heard: dict[int, np.ndarray] = {}
+        if st.hidden is not None:
+            for ids, hidden in st.heard.values():
+                heard.update(zip(ids.tolist(), hidden))
+            if st.needed is not None and len(st.needed):
+                self.stats["d2d_needed"] += len(st.needed)
+                self.stats["d2d_heard"] += sum(1 for p in st.needed.tolist() if p in heard)
+                self.stats["d2d_missing"] += sum(1 for p in st.needed.tolist() if p not in heard)
+                self.stats["d2d_wait_s"].append((time.time_ns() - st.granted_ns) / 1e9)
+        pk = core.ul_packets(st.obs, st.granted, st.hidden, self.grid.width, heard)
+        self.node.publish(self.keys.ulb(self.edge_index), "ulb", t=st.t, edge=self.edge_index, packets=pk,
+                          sent_ns=time.time_ns())
+        self.stats["ul_sent"] += len(pk)
+        st.stage = "dl"
+        st.deadline = self.timing.deadline_ns(st.t0, "dl")
+        d = self.buffered.pop(("dl", st.t), None)
+        if d is not None:
+            self._advance("dl", d)
+        else:
+            self.cond.notify()
+
+    # ------------------------------------------------------------ the step's stages
     def _advance(self, kind: str, msg: dict) -> None:
         st = self.cur
         if kind == "grants" and st.stage == "grants":
@@ -117,17 +236,17 @@ class EdgeLoop:
             if not granted.any():
                 self._finish(st, st.local)
                 return
-            pk = core.ul_packets(st.obs, granted, getattr(self.controller, "hidden", None), self.grid.width)
-            self.node.publish(self.keys.ulb(self.edge_index), "ulb", t=st.t, edge=self.edge_index, packets=pk,
-                              sent_ns=time.time_ns())
-            self.stats["ul_sent"] += len(pk)
-            st.stage = "dl"
-            st.deadline = self.timing.deadline_ns(st.t0, "dl")
-            d = self.buffered.pop(("dl", st.t), None)
-            if d is not None:
-                self._advance("dl", d)
-            else:
-                self.cond.notify()
+            st.granted = granted
+            if st.hidden is not None:
+                st.granted_ns = time.time_ns()
+                st.needed = core.d2d_needed(st.obs, granted)
+                st.sources = set(self.edge_of[st.needed].tolist())
+                if not self._d2d_complete(st):
+                    st.stage = "d2d"
+                    st.deadline = self.timing.deadline_ns(st.t0, "d2d")
+                    self.cond.notify()  # the time keeper picks up the new deadline (or polls liveness)
+                    return
+            self._send_ul(st)
         elif kind == "dl" and st.stage == "dl":
             recv = msg["_recv_ns"]
             arrive = max(int(msg.get("deliver_ns", recv)), recv)
@@ -142,10 +261,13 @@ class EdgeLoop:
             self.stats["dl_applied"] += int(delivered.sum())
             self._finish(st, final, dl_ok=st.obs.agent_ids[delivered])
 
-    def _close_missing(self) -> None:
-        """Close the open step without the message it waits for (its deadline passed)."""
+    def _close_missing(self, newer: bool = False) -> None:
+        """Close the open step without the message it waits for (its deadline passed, or
+        ``newer``: the next step's observations came)."""
         st = self.cur
-        if st.stage == "dl":
+        if st.stage == "d2d" and not newer:  # d2d deadline: the UL goes out, unheard peers as zeros
+            self._send_ul(st)
+        elif st.stage == "dl":
             self.stats["dl_missing"] += 1
             self._finish(st, st.local, dl_late=1)
         else:  # no grants came: nothing to send, act locally
@@ -170,6 +292,12 @@ class EdgeLoop:
             while not self.quit and (steps is None or self.stats["steps"] < steps):
                 deadline = self.cur.deadline if self.cur is not None else None
                 if deadline is None:
+                    st = self.cur
+                    if st is not None and st.stage == "d2d":  # lockstep: wait for live edges only
+                        self.cond.wait(LIVE_POLL_S)
+                        if self.cur is st and st.stage == "d2d" and self._d2d_complete(st):
+                            self._send_ul(st)
+                        continue
                     self.cond.wait(IDLE_WAIT_S)
                     continue
                 wait = (deadline - time.time_ns()) / 1e9
@@ -188,18 +316,25 @@ _NO_IDS = np.zeros(0, np.int64)
 
 
 def run_edge(node: Node, edge_index: int, agent_ids: range, controller, grid: Grid, seed: int,
-             timing: StepTiming, has_cloud: bool, cloud_mode: str = "override", steps: int | None = None) -> dict:
+             timing: StepTiming, has_cloud: bool, cloud_mode: str = "override", steps: int | None = None,
+             parts: list[range] | None = None) -> dict:
     # The controller keeps its agents' current fields; the cache only spares repeated BFS, so a
-    # small budget keeps the on-board footprint flat over a long run.
+    # small budget keeps the on-board footprint flat over a long run. A (re)started edge resets
+    # its controller: recurrent states start again from zeros.
     controller.reset(grid, np.arange(agent_ids.start, agent_ids.stop),
                      FieldCache(grid, max_bytes=2 * 2**20), seed)
-    loop = EdgeLoop(node, edge_index, agent_ids, controller, grid, seed, timing, has_cloud, cloud_mode)
+    loop = EdgeLoop(node, edge_index, agent_ids, controller, grid, seed, timing, has_cloud, cloud_mode, parts)
     keys = node.keys
+    # (d2d publishers are declared on first use: an edge talks only to the edges near its robots.)
     node.declare(keys.intent(edge_index), *((keys.ulb(edge_index),) if has_cloud else ()))
+    if loop.d2d and timing.lockstep:
+        node.watch_alive()  # a lockstep d2d wait waits only for live edges
     node.subscribe_callback(keys.obs(edge_index), loop.on_message)
     node.subscribe_callback(keys.control, loop.on_message)
     if has_cloud:
         node.subscribe_callback(keys.grants, loop.on_message)
         node.subscribe_callback(keys.dl(edge_index), loop.on_message)
+    if loop.d2d:
+        node.subscribe_callback(keys.d2d(edge_index), loop.on_message)
     node.announce(f"edge/{edge_index}")
     return loop.run(steps)

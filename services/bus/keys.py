@@ -55,6 +55,7 @@ class Keys:
         return f"{self.root}/intent/*"
 
     def d2d(self, edge: int) -> str:
+        """Edge ``edge``'s d2d inbox: FOV peers' hidden states sent to it by the other edges."""
         return f"{self.root}/d2d/{edge}"
 
     @property

@@ -19,7 +19,8 @@ ulrx       t, packets {agent: bytes}, answer (ids), expect   (channel -> cloud)
 dltx       t, packets {agent: bytes}, compute_s              (cloud -> channel)
 dl         t, packets {agent: bytes}                          (channel -> one edge process)
 intent     t, edge, ids, actions, dl_ok (ids), compute_s     (edge -> world)
-d2d        t, edge, ids, hidden                               (edge -> edges, lossless)
+d2d        t, edge, ids, hidden (float32, lossless)          (edge -> the edges hosting FOV peers of
+           its agents, on ``d2d/<receiving edge>``: the h_t the receiver's ULs carry for them)
 metrics    t, fields...                                       (any -> recorder / launcher)
 control    cmd ("start" | "quit" | ...), args                 (launcher -> all)
 =========  ============================================================================

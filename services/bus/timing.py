@@ -5,6 +5,8 @@ Relative to the step start ``t0`` (when the world publishes observations):
 ====================  =====================  ===============================================
 deadline              default (x tpkt)       a message later than this is lost (counted)
 ====================  =====================  ===============================================
+d2d at the edge       ``d2d`` = 0.25         FOV peers' hidden states heard after it: zeros in
+                                             the UL (d2d misses); the UL goes out then
 UL at the channel     ``ul`` = 0.30          UL packets (arrival + air time) after it
 DL plan at channel    ``cloud`` = 0.60       the cloud's DL batch after it: every DL lost
 DL at the edge        ``dl`` = 0.80          DL packets (arrival + air time) after it
@@ -24,6 +26,7 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class StepTiming:
     tpkt: float = 0.1
+    d2d: float = 0.25
     ul: float = 0.30
     cloud: float = 0.60
     dl: float = 0.80
@@ -37,7 +40,7 @@ class StepTiming:
         return t0_ns + int(getattr(self, which) * self.tpkt * 1e9)
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("tpkt", "ul", "cloud", "dl", "intent", "air_s", "lockstep")}
+        return {k: getattr(self, k) for k in ("tpkt", "d2d", "ul", "cloud", "dl", "intent", "air_s", "lockstep")}
 
 
 def remaining_s(deadline_ns: int | None, default: float = 0.05) -> float | None:

@@ -19,6 +19,9 @@ def add_run_flags(p: argparse.ArgumentParser, mode_default: str = "batch") -> No
     p.add_argument("--steps", type=int, default=d.steps, help="horizon H")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--controller", default=d.controller)
+    p.add_argument("--local", default=d.local, metavar="NAME",
+                   help="on-board controller run under --controller's cloud side (e.g. local-gru); "
+                        "default: the controller's own")
     p.add_argument("--fov", type=int, default=d.fov)
     p.add_argument("--eps-stay", type=float, default=d.eps_stay)
     p.add_argument("--eps-side", type=float, default=d.eps_side)
@@ -50,7 +53,7 @@ def parse_radio_overrides(items: list[str]) -> dict:
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     return RunConfig(map=args.map, agents=args.agents, steps=args.steps, seed=args.seed, controller=args.controller,
-                     mode=args.mode, scen=args.scen, maps_dir=args.maps_dir, fov=args.fov, eps_stay=args.eps_stay,
+                     local=getattr(args, "local", None), mode=args.mode, scen=args.scen, maps_dir=args.maps_dir, fov=args.fov, eps_stay=args.eps_stay,
                      eps_side=args.eps_side, eps_back=args.eps_back, scheduler=args.scheduler, rch=args.rch,
                      channel=args.channel, radio=parse_radio_overrides(args.radio), tau_ms=args.tau_ms,
                      tpkt=args.tpkt, lockstep=args.lockstep, edge_processes=args.edge_processes,

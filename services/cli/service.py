@@ -73,13 +73,14 @@ def cmd_edge(args) -> int:
 
 def cmd_channel(args) -> int:
     from channel_emulator.process import run_channel
+    from edge_agent.core import hidden_dim as hidden_dim_of
     from services.mapf.maps import resolve_map
     from services.runner.controllers import CONTROLLERS
 
     cfg, node, session, timing = _setup(args)
     grid = resolve_map(cfg.map, cfg.maps_dir)
     spec = CONTROLLERS[cfg.controller]
-    hidden_dim = getattr(spec.make_edge(), "hidden_dim", 0) or 0
+    hidden_dim = hidden_dim_of(CONTROLLERS[cfg.edge_controller].make_edge())  # what the edges upload
     stats = {}
     try:
         stats = run_channel(node, cfg, grid, timing, spec.cloud is not None, hidden_dim)
@@ -98,9 +99,13 @@ def cmd_cloud(args) -> int:
     spec = CONTROLLERS[cfg.controller]
     if spec.cloud is None:
         raise ValueError(f"controller: {cfg.controller} has no cloud side")
+    from edge_agent.core import hidden_dim as hidden_dim_of
+
+    hidden_dim = hidden_dim_of(CONTROLLERS[cfg.edge_controller].make_edge())  # the belief keeps what edges upload
     stats = {}
     try:
-        stats = run_cloud(node, spec.make_cloud(tau_ms=cfg.tau_ms), grid, cfg.agents, cfg.seed, cfg.steps)
+        stats = run_cloud(node, spec.make_cloud(tau_ms=cfg.tau_ms), grid, cfg.agents, cfg.seed, cfg.steps,
+                          hidden_dim=hidden_dim)
     finally:
         _finish(node, session, "cloud", _lite(stats))
     return 0

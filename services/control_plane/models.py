@@ -32,6 +32,7 @@ PATTERN_HINTS = {
     "map": "give a map name from the maps directory (letters, digits, _ . -) or a gen: spec, not a path",
     "scen": "give a .scen file name from the maps directory (letters, digits, _ . -), not a path",
     "controller": "a controller name (letters, digits, _ . -)",
+    "local": "an on-board controller name (letters, digits, _ . -)",
     "scheduler": "a scheduler name (letters, digits, _ . -)",
     "radio": "a radio parameter name (letters, digits, _)",
     "grid": "a config field name (letters, digits, _)",
@@ -67,6 +68,9 @@ _CONSTRAINTS: dict[str, tuple[Any, dict]] = {
     "steps": (int, dict(ge=0, le=1_000_000, description="horizon H")),
     "seed": (int, dict(ge=0, le=MAX_SEED)),
     "controller": (str, dict(min_length=1, max_length=64, pattern=KEY_PATTERN)),
+    "local": (Optional[str], dict(min_length=1, max_length=64, pattern=KEY_PATTERN,
+                                  description="the on-board controller under the controller's cloud side "
+                                              "(e.g. local-gru); null: the controller's own")),
     "mode": (Literal["batch", "service"], {}),
     "scen": (Optional[str], dict(min_length=1, max_length=NAME_MAX, pattern=NAME_PATTERN,
                                   description="a .scen file name in the maps directory")),

@@ -70,14 +70,14 @@ class BatchRun:
         self.cfg = cfg.validate()
         self.grid, self.env = build_world(cfg)
         spec = CONTROLLERS[cfg.controller]
-        self.edge = spec.make_edge()
+        self.edge = CONTROLLERS[cfg.edge_controller].make_edge()  # --local, else the controller's own
         self.edge.reset(self.grid, np.arange(cfg.agents), self.env.cache, cfg.seed)
         self.link = None
         if spec.cloud is not None or cloud is not None:
             from services.runner.link import CloudLink
 
             cache = DistanceCache(self.grid) if own_cloud_tables else self.env.cache
-            self.link = CloudLink(cfg, self.grid, cache, cloud=cloud)
+            self.link = CloudLink(cfg, self.grid, cache, cloud=cloud, hidden_dim=edge_core.hidden_dim(self.edge))
         self.metrics = Metrics(cfg, self.grid)
         self.recorder = None
         if cfg.record:
@@ -98,7 +98,7 @@ class BatchRun:
         logits = self.edge.act(obs)
         link_step = None
         if self.link is not None:
-            link_step = self.link.step(obs, logits)
+            link_step = self.link.step(obs, logits, hidden=edge_core.d2d_hidden(self.edge, obs))
             logits = link_step.final_logits
         actions = edge_core.select(self.cfg.seed, obs, logits, self.edge.sample)  # the edge process's rule
         info = env.step(actions)

@@ -23,6 +23,9 @@ class RunConfig:
     steps: int = 128
     seed: int = 0
     controller: str = "local-astar"
+    # The on-board controller: an edge-only registry name (e.g. "local-gru") run on every robot
+    # under the controller's cloud side; None = the controller's own edge controller.
+    local: str | None = None
     mode: str = "batch"
     scen: str | None = None
     maps_dir: str | None = None
@@ -45,6 +48,11 @@ class RunConfig:
     record: str | None = None
 
     @property
+    def edge_controller(self) -> str:
+        """The registry name whose edge controller runs on the robots (``local`` or the controller's)."""
+        return self.local if self.local is not None else self.controller
+
+    @property
     def eps(self) -> tuple[float, float, float]:
         return (float(self.eps_stay), float(self.eps_side), float(self.eps_back))
 
@@ -59,6 +67,10 @@ class RunConfig:
             raise ConfigError(f"mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.controller not in CONTROLLERS:
             raise ConfigError(f"controller: unknown {self.controller!r} (known: {', '.join(sorted(CONTROLLERS))})")
+        if self.local is not None:
+            onboard = sorted(name for name, spec in CONTROLLERS.items() if spec.cloud is None)
+            if not isinstance(self.local, str) or self.local not in onboard:
+                raise ConfigError(f"local: unknown on-board controller {self.local!r} (known: {', '.join(onboard)})")
         from channel_emulator.schedulers import SCHEDULERS
         from services.radio.config import RadioConfig
 

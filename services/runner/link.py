@@ -24,8 +24,11 @@ from services.runner.summary import empty_packets
 
 
 class LinkStep:
-    def __init__(self, final_logits, connected, ul_granted, ul_ok, dl_granted, dl_ok, counts, record):
+    def __init__(self, final_logits, connected, ul_granted, ul_ok, dl_granted, dl_ok, counts, record,
+                 ul_packets=None, ul_delivered=None):
         self.final_logits = final_logits
+        self.ul_packets = ul_packets or {}  # agent -> the UL bytes it sent
+        self.ul_delivered = ul_delivered or {}  # agent -> UL bytes the channel delivered to the cloud
         self.connected = connected  # c~_i: UL delivered and DL delivered this step
         self.ul_granted = ul_granted
         self.ul_ok = ul_ok
@@ -42,24 +45,30 @@ class LinkStep:
 
 
 class CloudLink:
-    def __init__(self, cfg: RunConfig, grid: Grid, cache: DistanceCache, cloud=None):
-        """``cloud``: a cloud controller instance to use instead of the registry's (benchmarks)."""
+    def __init__(self, cfg: RunConfig, grid: Grid, cache: DistanceCache, cloud=None, hidden_dim: int | None = None):
+        """``cloud``: a cloud controller instance to use instead of the registry's (benchmarks);
+        ``hidden_dim``: the d_h of the edge controller that runs (default: ``cfg``'s edge controller's)."""
         self.cfg = cfg
         self.grid = grid
-        spec = CONTROLLERS[cfg.controller]
-        self.channel = ChannelCore(grid, cfg, hidden_dim=getattr(spec.make_edge(), "hidden_dim", 0) or 0)
+        if hidden_dim is None:
+            hidden_dim = edge.hidden_dim(CONTROLLERS[cfg.edge_controller].make_edge())
+        self.hidden_dim = int(hidden_dim)
+        self.channel = ChannelCore(grid, cfg, hidden_dim=self.hidden_dim)
         self.cloud = CONTROLLERS[cfg.controller].make_cloud(tau_ms=cfg.tau_ms) if cloud is None else cloud
         self.cloud.reset(grid, cfg.agents, cache, cfg.seed)
-        self.belief = Belief(cfg.agents)
+        self.belief = Belief(cfg.agents, self.hidden_dim or None)
         self.totals = empty_packets()
 
-    def step(self, obs: Observation, local: np.ndarray, goals: np.ndarray | None = None) -> LinkStep:
+    def step(self, obs: Observation, local: np.ndarray, goals: np.ndarray | None = None,
+             hidden: np.ndarray | None = None) -> LinkStep:
+        """``hidden``: h_t of every agent (rows of ``obs``; ``edge_agent.core.d2d_hidden``), or None
+        for an edge controller without recurrent state. In batch mode every FOV peer is heard."""
         t, n = obs.t, obs.n
         ch = self.channel
         ul_ids, _ = ch.begin(t, obs.positions)
         granted = np.zeros(n, bool)
         granted[ul_ids] = True
-        ul = edge.ul_packets(obs, granted, getattr(self, "hidden", None), self.grid.width)
+        ul = edge.ul_packets(obs, granted, hidden, self.grid.width)
         delivered_ul, answer = ch.uplink(t, ul)
         reported, _ = self.belief.update(t, delivered_ul, self.grid.width)
         answer_mask = np.zeros(n, bool)
@@ -80,7 +89,7 @@ class CloudLink:
         if report is not None and answer_mask.any():
             # The planner's own per-step report (e.g. ODrM*: ran, windows, |V|, timeouts).
             row.update({f"cloud_{k}": v for k, v in report().items() if isinstance(v, (int, float, bool))})
-        return LinkStep(final, got, granted, ul_ok, answer_mask, got, row, ch.step_record())
+        return LinkStep(final, got, granted, ul_ok, answer_mask, got, row, ch.step_record(), ul, delivered_ul)
 
     def summary(self) -> dict:
         out = {"packets": dict(self.totals)}

@@ -65,8 +65,9 @@ def edge_argv(cfg, config_path: str, endpoint: str, run_id: str, edge_index: int
     spec = CONTROLLERS[cfg.controller]
     cloud = spec.make_cloud(tau_ms=cfg.tau_ms) if spec.cloud else None
     timing = timing_for(cfg)
+    local = CONTROLLERS[cfg.edge_controller].edge  # --local, else the controller's own
     argv = ["--endpoint", endpoint, "--run-id", run_id, "--config", config_path, "--edge-index", str(edge_index),
-            "--agents", agents, "--local", spec.edge, "--cloud-mode", cloud.mode if cloud else "none",
+            "--agents", agents, "--local", local, "--cloud-mode", cloud.mode if cloud else "none",
             "--tpkt", str(timing.tpkt), "--air-s", str(timing.air_s)]
     if timing.lockstep:
         argv.append("--lockstep")
@@ -360,6 +361,12 @@ def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: Launch) -> dict:
     edge_stats = [f.get("stats", {}) for k, f in finals.items() if k.startswith("edge/")]
     per_step = [st["handler_cpu_s"] / st["steps"] for st in edge_stats if st.get("steps") and "handler_cpu_s" in st]
     summary["edge_cpu_ms_per_step"] = round(1e3 * sum(per_step) / len(per_step), 3) if per_step else None
+    d2d = [st for st in edge_stats if "d2d_sent" in st]
+    if d2d:  # the short-range exchange of hidden states (edge controllers with recurrent state only)
+        summary["d2d"] = {k: sum(int(st.get(f"d2d_{k}", 0)) for st in d2d)
+                          for k in ("sent", "needed", "heard", "missing", "late", "bad")}
+        waits = [st["d2d_wait_s"] for st in d2d if isinstance(st.get("d2d_wait_s"), dict) and st["d2d_wait_s"]["n"]]
+        summary["d2d"]["wait_ms_max"] = round(1e3 * max((w["max"] for w in waits), default=0.0), 3)
     obs_lat = [st["obs_latency_s"]["mean"] for st in edge_stats if isinstance(st.get("obs_latency_s"), dict)]
     summary["edge_obs_latency_ms_mean"] = round(1e3 * sum(obs_lat) / len(obs_lat), 3) if obs_lat else None
     if "controller" in cl:
