@@ -76,6 +76,7 @@ class EdgeLoop:
         for k, r in enumerate(parts):
             self.edge_of[r.start:r.stop] = k
         self.d2d_buffered: dict[int, dict[int, tuple]] = {}  # t -> source edge -> (ids, hidden)
+        self.d2d_unheard: tuple[int, set[int]] = (-1, set())  # (t, edges whose rows went out as zeros)
         self.cond = threading.Condition(threading.Lock())
         self.cur: _Step | None = None
         self.last_t = -1
@@ -186,17 +187,15 @@ class EdgeLoop:
             self.stats["d2d_bad"] += 1
             return
         st = self.cur
-        if st is not None and st.t == t:
-            if st.stage in ("d2d", "grants"):
-                st.heard[src] = (ids, hidden)
-                if st.stage == "d2d" and self._d2d_complete(st):
-                    self._send_ul(st)
-            else:  # the UL already went out (or the step has no UL): too late to be used
-                self.stats["d2d_late"] += 1
+        if st is not None and st.t == t and st.stage in ("d2d", "grants"):
+            st.heard[src] = (ids, hidden)
+            if st.stage == "d2d" and self._d2d_complete(st):
+                self._send_ul(st)
         elif t > self.last_t:  # before this step's observations: kept for it
             self.d2d_buffered.setdefault(t, {})[src] = (ids, hidden)
-        else:
-            self.stats["d2d_late"] += 1
+        elif self.d2d_unheard[0] == t and src in self.d2d_unheard[1]:
+            self.stats["d2d_late"] += 1  # needed, but the UL had gone out without it
+        # (else: a step that needed nothing from this edge, e.g. none of its agents was granted)
 
     def _d2d_complete(self, st: _Step) -> bool:
         """Every edge hosting a needed peer has been heard (lockstep: every such edge still alive)."""
@@ -212,10 +211,13 @@ class EdgeLoop:
             for ids, hidden in st.heard.values():
                 heard.update(zip(ids.tolist(), hidden))
             if st.needed is not None and len(st.needed):
+                missing = sum(1 for p in st.needed.tolist() if p not in heard)
                 self.stats["d2d_needed"] += len(st.needed)
-                self.stats["d2d_heard"] += sum(1 for p in st.needed.tolist() if p in heard)
-                self.stats["d2d_missing"] += sum(1 for p in st.needed.tolist() if p not in heard)
+                self.stats["d2d_heard"] += len(st.needed) - missing
+                self.stats["d2d_missing"] += missing
                 self.stats["d2d_wait_s"].append((time.time_ns() - st.granted_ns) / 1e9)
+                if missing:
+                    self.d2d_unheard = (st.t, st.sources - set(st.heard))
         pk = core.ul_packets(st.obs, st.granted, st.hidden, self.grid.width, heard)
         self.node.publish(self.keys.ulb(self.edge_index), "ulb", t=st.t, edge=self.edge_index, packets=pk,
                           sent_ns=time.time_ns())

@@ -5,8 +5,9 @@ Relative to the step start ``t0`` (when the world publishes observations):
 ====================  =====================  ===============================================
 deadline              default (x tpkt)       a message later than this is lost (counted)
 ====================  =====================  ===============================================
-d2d at the edge       ``d2d`` = 0.25         FOV peers' hidden states heard after it: zeros in
-                                             the UL (d2d misses); the UL goes out then
+d2d at the edge       ``d2d`` = 0.20         FOV peers' hidden states heard after it: zeros in
+                                             the UL (d2d misses); the UL goes out then, with
+                                             the rest of the UL window to reach the channel
 UL at the channel     ``ul`` = 0.30          UL packets (arrival + air time) after it
 DL plan at channel    ``cloud`` = 0.60       the cloud's DL batch after it: every DL lost
 DL at the edge        ``dl`` = 0.80          DL packets (arrival + air time) after it
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class StepTiming:
     tpkt: float = 0.1
-    d2d: float = 0.25
+    d2d: float = 0.20
     ul: float = 0.30
     cloud: float = 0.60
     dl: float = 0.80
