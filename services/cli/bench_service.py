@@ -16,7 +16,8 @@ def bench_service(args) -> int:
     from services.runner.config import ConfigError, RunConfig
     from services.runner.service import run_service
 
-    for flag, value in (("--floor-steps", args.floor_steps), ("--ref-rounds", args.ref_rounds)):
+    for flag, value in (("--floor-steps", args.floor_steps), ("--ref-rounds", args.ref_rounds),
+                        ("--compare-steps", args.compare_steps)):
         if value < 0:
             raise ConfigError(f"{flag}: must be a non-negative integer, got {value}")
 
@@ -54,7 +55,15 @@ def bench_service(args) -> int:
         "edge_rss_mb_max": round(max((max(v) for v in edge_rss), default=0.0), 1),
         "rss_growth_max": round(growth, 4), "rss_growth_worst_process": worst,
         "rss_mb": {k: [round(v[1], 1), round(v[-1], 1)] for k, v in rss.items() if not k.startswith("edge/")}, "tnct": s["tnct"], "packets": s["packets"],
+        "edge_cpu_ms_per_step": s.get("edge_cpu_ms_per_step"),
     }
+    if args.compare_controller:
+        # Another controller's edge cost, same machine and run (e.g. local-gru beside local-astar).
+        cmp_cfg = dataclasses.replace(cfg, controller=args.compare_controller, steps=args.compare_steps).validate()
+        c = run_service(cmp_cfg)
+        row["compare"] = {"controller": cmp_cfg.controller, "steps": c["steps"],
+                          "edge_cpu_ms_per_step": c.get("edge_cpu_ms_per_step"),
+                          "overhead_ms": c["latency"]["overhead"], "steps_meeting_deadlines": _on_time(c)}
     if args.floor_steps > 0 and cfg.controller != "stay":
         # The emulator's own floor, same machine and run: the same soak with controllers that do
         # no work (``stay``); the main soak's overhead minus this is what its controller costs.
@@ -105,5 +114,8 @@ def add_bench_service(bsub) -> None:
     p.add_argument("--floor-steps", type=int, default=200,
                    help="steps of the same soak with the no-work 'stay' controller, run after it: the "
                         "emulator's own floor (0: skip)")
+    p.add_argument("--compare-controller", default=None,
+                   help="after the soak, the same soak with this controller (its edge CPU per step beside)")
+    p.add_argument("--compare-steps", type=int, default=200)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=bench_service)

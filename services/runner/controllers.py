@@ -33,6 +33,12 @@ def _load(ref: str):
 _ALL = [
     ControllerSpec("local-astar", "edge_agent.local_astar:LocalAStar", None,
                    "follow a shortest path (BFS/A*); no communication"),
+    ControllerSpec("astar-plain", "edge_agent.local_astar:AStarPlain", None,
+                   "the paper's local A* exactly: next move on the shortest path, no penalty, no escape"),
+    ControllerSpec("local-gru", "edge_agent.local_gru:LocalGru", None,
+                   "on-board CNN-GRU policy (behaviour cloning, then actor-critic); NumPy inference"),
+    ControllerSpec("local-gru-noil", "edge_agent.local_gru:LocalGruNoIL", None,
+                   "the CNN-GRU trained by actor-critic from scratch (the paper's no-imitation ablation)"),
     ControllerSpec("stay", "edge_agent.stay:Stay", None,
                    "every robot stays, no computation: measures the emulator's own floor"),
     ControllerSpec("reserve-astar", "edge_agent.local_astar:LocalAStar", "cloud_server.reservation:ReservationPlanner",

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import copy
 import json
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -169,6 +170,7 @@ def train(cfg: ACConfig, progress: bool = True) -> dict:
     rng = np.random.default_rng([cfg.seed, streams.TRAIN_AC])
     log = Log(out, cfg.resume)
     start = agent_steps = 0
+    best_resumed = float("-inf")
     state_path = out / "state.pt"
     if cfg.resume and state_path.exists():
         st = torch.load(state_path, weights_only=False)
@@ -179,6 +181,7 @@ def train(cfg: ACConfig, progress: bool = True) -> dict:
         torch.set_rng_state(st["torch_rng"])
         start = st["iteration"] + 1
         agent_steps = st.get("agent_steps", 0)
+        best_resumed = st.get("best", float("-inf"))
         print(f"resumed at iteration {start}")
     n_lo, n_hi = min(cfg.agents), max(cfg.agents)
     per_episode = cfg.steps // cfg.rollout
@@ -186,6 +189,7 @@ def train(cfg: ACConfig, progress: bool = True) -> dict:
     bar = tqdm(total=cfg.iterations, initial=start, desc="ac", disable=not progress)
     result: dict = {}
     envs = h = h_tgt = None
+    best = best_resumed
     for it in range(start, cfg.iterations):
         if envs is None or envs.done:
             frac = min(1.0, it / max(1.0, cfg.curriculum_frac * cfg.iterations))
@@ -277,9 +281,13 @@ def train(cfg: ACConfig, progress: bool = True) -> dict:
                                               "wall_s": row["wall_s"]})
             ev = evaluate(str(path), eval_cells, list(cfg.eval_seeds), cfg.maps_dir, 128)
             row.update({f"eval/{k}": v for k, v in ev.items()})
+            score = float(np.mean(list(ev.values()))) if ev else float("-inf")
+            if score > best:  # model selection on the evaluation seeds (never the benchmark's 0..9)
+                best = score
+                shutil.copyfile(path, out / "local-gru-best.npz")
             torch.save({"net": net.state_dict(), "target": target.state_dict(), "opt": opt.state_dict(),
                         "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "iteration": it,
-                        "agent_steps": agent_steps}, state_path)
+                        "agent_steps": agent_steps, "best": best}, state_path)
         log.write(row)
         if "eval/" + (f"{eval_cells[0].map}/{eval_cells[0].agents}" if eval_cells else "") in row:
             log.plot("iteration", "actor-critic, eval TNCT" + (" (from BC)" if cfg.init else " (from scratch)"))
