@@ -281,6 +281,8 @@ def train(cfg: ACConfig, progress: bool = True) -> dict:
                                               "wall_s": row["wall_s"]})
             ev = evaluate(str(path), eval_cells, list(cfg.eval_seeds), cfg.maps_dir, 128)
             row.update({f"eval/{k}": v for k, v in ev.items()})
+            (out / "snap").mkdir(exist_ok=True)
+            shutil.copyfile(path, out / "snap" / f"it{it}.npz")  # every evaluated export, for model selection
             score = float(np.mean(list(ev.values()))) if ev else float("-inf")
             if score > best:  # model selection on the evaluation seeds (never the benchmark's 0..9)
                 best = score
