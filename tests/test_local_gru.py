@@ -285,3 +285,18 @@ def test_bad_checkpoint_is_one_line_error_naming_file_and_field(tmp_path, random
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("cdc: error:") and str(p) in lines[0], r.stderr
+
+
+def test_lockstep_service_equals_batch_with_shipped_local_gru(tmp_path):
+    """The shipped policy alone (no cloud) over 2 edge processes, lockstep: the same TNCT and
+    events as batch mode (sampling keyed by (seed, step, agent), hidden states per edge)."""
+    from services.runner.batch import BatchRun
+    from services.runner.config import RunConfig
+    from services.runner.service import run_service
+
+    cfg = dict(map=GEN_MAP, agents=24, steps=24, seed=2, controller="local-gru", edge_processes=2)
+    b = BatchRun(RunConfig(**cfg)).run()
+    s = run_service(RunConfig(mode="service", lockstep=True, **cfg), run_dir=tmp_path / "svc")
+    assert b["tnct"] > 0
+    assert s["tnct"] == b["tnct"] and s["events"] == b["events"]
+    assert s["handler_errors"]["edges"] == 0 and s["bad_messages"]["edges"] == 0
