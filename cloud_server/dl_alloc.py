@@ -1,5 +1,6 @@
 """Event-aware downlink allocation and conflict gating (the paper's "Downlink allocation" and
-"Conflict gating"; issue 13, part 5). Pure NumPy components: scores in, grants out.
+"Conflict gating"; issue 13, part 5). Pure components: scores in, grants out (NumPy; the gating's
+inner loop is compiled with numba, as the context's kernels are).
 
 **Score** (:func:`dl_scores`), per agent i:
 ``s_i = φ(κ_i) · p_DL_i · (Σ_e ω_e ρ_{i,e} σ_{i,e}) · ΔD_i`` with
@@ -59,6 +60,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import numba as nb
 import numpy as np
 
 from .events import EVENTS
@@ -279,54 +281,84 @@ def gate_crops(x: np.ndarray, agents: np.ndarray, rollout: "Rollout", kappa: np.
         raise ValueError(f"agents: expected ({a_n},) ids, one per crop, got {np.shape(agents)}")
     kr = k // 2
     big_r = int(rollout.radius)
-    size = 2 * big_r + 1
     ch = {c: i for i, c in enumerate(channels)}
     others = [ch[c] for c in channels if c.startswith("others_")]
     selfs = [ch[c] for c in channels if c.startswith("self_")]
     ids = np.asarray(rollout.ids, np.int64)
     anchors = np.asarray(rollout.anchors, np.int64)
     kap = np.asarray(kappa, np.int64)
+    need = max(int(ids.max(initial=-1)), int(np.max(agents, initial=-1))) + 1
+    if kap.ndim != 1 or len(kap) < need:
+        raise ValueError(f"kappa: one rank per agent id (at least {need}), got shape {kap.shape}")
+    row_of = np.full(need, -1, np.int64)
+    row_of[ids] = np.arange(len(ids))
+    rows = row_of[np.asarray(agents, np.int64)]
+    belief = np.ascontiguousarray(rollout.belief, np.float32)
     fp = footprints(rollout, tau)
-    row_of = {int(g): r for r, g in enumerate(ids)}
-    ar_all, ac_all = anchors // width, anchors % width
+    if out.dtype != np.float32:
+        out = out.astype(np.float32)
+    _gate(np.ascontiguousarray(x, np.float32), out, rows, anchors // width, anchors % width, kap[ids], belief, fp,
+          kr, big_r, bool(ignore_lower), ch["obstacle"], ch["heuristic"], ch["per"], np.array(others, np.int64),
+          np.array(selfs, np.int64), np.zeros((k, k), np.bool_))
+    return out
+
+
+@nb.njit(cache=True, nogil=True, boundscheck=False)
+def _gate(x, out, rows, ar_all, ac_all, kap, belief, fp, kr, big_r, ignore_lower, c_obst, c_heu, c_per, others,
+          selfs, gate):
+    """Compiled body of :func:`gate_crops`: ``rows`` (A,) the rollout row of each crop (-1: not
+    rolled), ``kap`` (M,) the rolled agents' ranks."""
+    a_n, k, m = x.shape[0], x.shape[2], ar_all.shape[0]
+    size = 2 * big_r + 1
     reach = kr + big_r
     for a in range(a_n):
-        g = int(agents[a])
-        ri = row_of.get(g)
-        if ri is None:
+        ri = rows[a]
+        if ri < 0:
             continue
-        ar, ac = int(ar_all[ri]), int(ac_all[ri])
-        ki = kap[g]
-        near = np.flatnonzero((np.abs(ar_all - ar) <= reach) & (np.abs(ac_all - ac) <= reach))
-        gate = np.zeros((k, k), bool)
-        for j in near:
-            gj = int(ids[j])
-            if gj == g or kap[gj] < 0 or ki < 0:
+        ki = kap[ri]
+        ar, ac = ar_all[ri], ac_all[ri]
+        gate[:, :] = False
+        for j in range(m):
+            if j == ri or abs(ar_all[j] - ar) > reach or abs(ac_all[j] - ac) > reach:
                 continue
-            # crop (yy, xx) <-> global (ar - kr + yy, ac - kr + xx) <-> window (.. - (aj - R))
-            oy = ar - kr - (int(ar_all[j]) - big_r)
-            ox = ac - kr - (int(ac_all[j]) - big_r)
+            kj = kap[j]
+            if kj < 0 or ki < 0:
+                continue
+            # crop (yy, xx) <-> global (ar - kr + yy, ac - kr + xx) <-> j's window (yy + oy, xx + ox)
+            oy = ar - kr - (ar_all[j] - big_r)
+            ox = ac - kr - (ac_all[j] - big_r)
             y0, y1 = max(0, -oy), min(k, size - oy)
             x0, x1 = max(0, -ox), min(k, size - ox)
-            if y0 >= y1 or x0 >= x1:
-                continue
-            if kap[gj] < ki:
-                gate[y0:y1, x0:x1] |= fp[j, oy + y0:oy + y1, ox + x0:ox + x1]
+            if kj < ki:
+                for yy in range(y0, y1):
+                    for xx in range(x0, x1):
+                        if fp[j, yy + oy, xx + ox]:
+                            gate[yy, xx] = True
             elif ignore_lower:
-                for t, c in enumerate(others):
-                    out[a, c, y0:y1, x0:x1] -= rollout.belief[t, j, oy + y0:oy + y1, ox + x0:ox + x1]
+                for t in range(others.shape[0]):
+                    c = others[t]
+                    for yy in range(y0, y1):
+                        for xx in range(x0, x1):
+                            out[a, c, yy, xx] -= belief[t, j, yy + oy, xx + ox]
         if ignore_lower:
-            for c in others:
-                np.maximum(out[a, c], 0.0, out=out[a, c])
-        gate[kr, kr] = False
-        gate &= x[a, ch["obstacle"]] == 0  # real obstacles stay as they are
-        if gate.any():
-            out[a, ch["obstacle"]][gate] = 1.0
-            out[a, ch["heuristic"]][gate] = 0.0
-            out[a, ch["per"]][gate] = 1.0
-            for c in others + selfs:
-                out[a, c][gate] = 0.0
-    return out
+            for t in range(others.shape[0]):
+                c = others[t]
+                for yy in range(k):
+                    for xx in range(k):
+                        if out[a, c, yy, xx] < 0.0:
+                            out[a, c, yy, xx] = 0.0
+        gate[kr, kr] = False  # the agent's own cell
+        for yy in range(k):
+            for xx in range(k):
+                if not gate[yy, xx] or x[a, c_obst, yy, xx] != 0.0:  # real obstacles stay as they are
+                    continue
+                out[a, c_obst, yy, xx] = 1.0
+                out[a, c_heu, yy, xx] = 0.0
+                out[a, c_per, yy, xx] = 1.0
+                for t in range(others.shape[0]):
+                    out[a, others[t], yy, xx] = 0.0
+                for t in range(selfs.shape[0]):
+                    out[a, selfs[t], yy, xx] = 0.0
 
 
 __all__ = ["DEFAULT_OMEGA", "refinement_kl", "phi", "event_score", "dl_scores", "DlInputs", "DlGrant", "grant",
