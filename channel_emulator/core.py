@@ -35,6 +35,7 @@ class ChannelCore:
         self.rng = np.random.default_rng([int(cfg.seed), streams.CHANNEL])
         self.n = int(cfg.agents)
         self._totals = {"ul": _zero(), "dl": _zero()}
+        self._bits = {"ul": 0, "dl": 0}  # bits of the packets put on the air (what the FBL draw charged)
         self._reset_step()
 
     def _reset_step(self) -> None:
@@ -70,6 +71,7 @@ class ChannelCore:
             if i not in packets:
                 continue  # the edge sent nothing (dead process): no attempt on the air
             s["attempted"] += 1
+            self._bits["ul"] += 8 * len(packets[i])
             if i in late:
                 s["lost_deadline"] += 1
             elif good:
@@ -106,6 +108,8 @@ class ChannelCore:
         lost_fbl = set(self._ul_fail_fbl)
         for i, good in zip(answer.tolist(), np.asarray(ok).tolist()):
             s["attempted"] += 1
+            if i in pk:
+                self._bits["dl"] += 8 * len(pk[i])
             if packets is None or i not in pk or i in late:
                 s["lost_deadline"] += 1
                 lost_deadline.add(i)
@@ -137,7 +141,18 @@ class ChannelCore:
         return self._rec_grants, self._rec_out
 
     def link_totals(self) -> dict:
-        return {"ul": dict(self._totals["ul"]), "dl": dict(self._totals["dl"])}
+        """Per link: the packet counts, the bits put on the air, bits per packet and the FBL loss
+        rate, so runs at the same r_ch say what channel each controller faced (a UL that carries
+        hidden states is ~12x the bits of a position-only UL, and loses more)."""
+        out = {}
+        for k in ("ul", "dl"):
+            t = dict(self._totals[k])
+            sent = self._bits[k]
+            t["bits"] = int(sent)
+            t["bits_per_packet"] = round(sent / t["attempted"], 1) if t["attempted"] else 0.0
+            t["fbl_loss"] = round(t["lost_fbl"] / t["attempted"], 4) if t["attempted"] else 0.0
+            out[k] = t
+        return out
 
 
 def _zero() -> dict:

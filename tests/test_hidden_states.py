@@ -262,3 +262,21 @@ def test_hidden_state_is_carried_across_steps_and_reset_when_an_edge_restarts(gr
     first = told[after[0]]
     assert np.allclose(first["hidden"], step_rows(after[0], first["ids"], np.zeros((len(first["ids"]), D_H),
                                                                                   np.float32)), atol=1e-5)
+
+
+def test_summary_reports_the_bits_each_link_carried(gru):
+    """packets.ul.bits is exactly the bits of the UL packets put on the air; hidden states make
+    the UL many times larger than a position-only UL (what the FBL draw charges)."""
+    per = {}
+    for local in ("local-astar", "local-gru"):
+        sent = []
+        run = BatchRun(RunConfig(**dict(BASE, local=local)))
+        s = run.run(on_step=lambda rec: sent.extend(len(p) for p in rec.link.ul_packets.values()))
+        ul = s["packets"]["ul"]
+        assert ul["attempted"] == len(sent) > 0
+        assert ul["bits"] == 8 * sum(sent)
+        assert ul["bits_per_packet"] == round(ul["bits"] / ul["attempted"], 1)
+        assert ul["fbl_loss"] == round(ul["lost_fbl"] / ul["attempted"], 4)
+        assert s["packets"]["dl"]["bits"] > 0
+        per[local] = ul["bits_per_packet"]
+    assert per["local-gru"] > 8 * per["local-astar"]
