@@ -90,29 +90,9 @@ def test_residual_is_exactly_zero_at_init_and_actions_equal_local():
 
 def test_zero_residual_on_a_real_fused_context():
     """On ContextBuilder's own crops and mirrored logits: Δℓ = 0, so the edge's actions are local-gru's."""
-    from cloud_server.context import ContextBuilder, ContextConfig
-    from cloud_server.mirror import Mirror
-    from edge_agent.local_gru import WEIGHTS_DIR  # the shipped weights' folder (tests may import the edge)
-    from services.mapf.controller import CloudView
-    from services.mapf.heuristics import DistanceCache
-    from services.mapf.maps import resolve_map
-    from services.radio.config import RadioConfig
-    from services.radio.snr_field import SnrField
+    from tests.helpers import random_cloud_context
 
-    grid = resolve_map("gen:random:24x24:0.15:seed=3")
-    mirror = Mirror(WEIGHTS_DIR / "local-gru.npz", threads=1)
-    builder = ContextBuilder(grid, mirror, DistanceCache(grid), SnrField(grid, RadioConfig(), 0), ContextConfig())
-    rng = np.random.default_rng(0)
-    n = 30
-    free = np.flatnonzero(grid.component == np.argmax(grid.component_size))
-    pos = rng.choice(free, n, replace=False)
-    goals = rng.choice(free, n)
-    goals = np.where(goals == pos, np.roll(pos, 1), goals)
-    t = 5
-    last = t - rng.integers(0, 3, n)
-    view = CloudView(t, pos, last, goals, last == t, np.ones(n, bool),
-                     rng.normal(0, 0.3, (n, mirror.d_h)).astype(np.float32))
-    ctx = builder.build(view)
+    grid, mirror, view, ctx, rng = random_cloud_context()
     net = CloudNet(CloudNetConfig.for_channels(ctx.channels, crop=ctx.x.shape[-1]))
     with torch.no_grad():
         out = net(ctx.tensor(), torch.from_numpy(ctx.logits))

@@ -210,30 +210,11 @@ def test_gating_lines_up_with_a_real_fused_context():
     no other mass; the lowest-priority one gets exactly every other footprint (in the map) gated."""
     import torch
 
-    from cloud_server.context import ContextBuilder, ContextConfig
-    from cloud_server.mirror import Mirror
-    from edge_agent.local_gru import WEIGHTS_DIR  # the shipped weights' folder (tests may import the edge)
-    from services.mapf.controller import CloudView
-    from services.mapf.heuristics import DistanceCache
-    from services.mapf.maps import resolve_map
-    from services.radio.config import RadioConfig
-    from services.radio.snr_field import SnrField
-
     torch.set_num_threads(1)
-    grid = resolve_map("gen:random:24x24:0.15:seed=3")
-    mirror = Mirror(WEIGHTS_DIR / "local-gru.npz", threads=1)
-    builder = ContextBuilder(grid, mirror, DistanceCache(grid), SnrField(grid, RadioConfig(), 0), ContextConfig())
-    rng = np.random.default_rng(0)
-    n = 30
-    free = np.flatnonzero(grid.component == np.argmax(grid.component_size))
-    pos = rng.choice(free, n, replace=False)
-    goals = rng.choice(free, n)
-    goals = np.where(goals == pos, np.roll(pos, 1), goals)
-    t = 5
-    last = t - rng.integers(0, 3, n)
-    view = CloudView(t, pos, last, goals, last == t, np.ones(n, bool),
-                     rng.normal(0, 0.3, (n, mirror.d_h)).astype(np.float32))
-    ctx = builder.build(view)
+    from tests.helpers import random_cloud_context
+
+    grid, mirror, view, ctx, rng = random_cloud_context()
+    n = len(view.goals)
     ro, w, k = ctx.rollout, grid.width, ctx.x.shape[-1]
     a = 0
     g0 = int(ctx.agents[a])

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import typing
 
 STAGES = {"bc": ("services.train.bc_local", "BCConfig"), "ac": ("services.train.ac_local", "ACConfig")}
 

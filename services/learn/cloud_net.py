@@ -51,13 +51,13 @@ float32 under its ``state_dict`` name plus ``__info__``, a JSON string with ``fo
 """
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import NamedTuple, Sequence
 
-import numpy as np
 import torch
 from torch import nn
+
+from . import npz
 
 N_ACTIONS = 5
 N_EVENTS = 4  # vertex, edge, wall, wait (cloud_server.events.EVENTS)
@@ -220,31 +220,18 @@ def count(net: CloudNet) -> tuple[int, int]:
 
 def export_npz(net: CloudNet, path: str, meta: dict | None = None) -> None:
     """Every weight as float32 under its ``state_dict`` name, plus the config and ``meta`` (command,
-    seed, wall time, training stage) as a JSON string ``__info__``."""
-    arrays = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in net.state_dict().items()}
-    info = {"format": FORMAT, "config": asdict(net.cfg), "meta": meta or {}}
-    np.savez_compressed(path, __info__=np.array(json.dumps(info)), **arrays)
+    seed, wall time, training stage) as a JSON string ``__info__`` (``services/learn/npz.py``)."""
+    npz.save(net, path, FORMAT, meta)
 
 
 def load_npz(path: str) -> CloudNet:
     """A :class:`CloudNet` from an exported ``.npz`` (the inverse of :func:`export_npz`)."""
-    with np.load(path, allow_pickle=False) as z:
-        info = json.loads(str(z["__info__"]))
-        if info.get("format") != FORMAT:
-            raise ValueError(f"{path}: format {info.get('format')!r}, expected {FORMAT!r}")
-        net = CloudNet(CloudNetConfig(**info["config"]))
-        missing = [k for k in net.state_dict() if k not in z.files]
-        if missing:
-            raise ValueError(f"{path}: missing tensors {missing}")
-        state = {k: torch.from_numpy(z[k]) for k in net.state_dict()}
-    net.load_state_dict(state)
-    return net
+    return npz.load(path, FORMAT, lambda cfg: CloudNet(CloudNetConfig(**cfg)))
 
 
 def load_info(path: str) -> dict:
     """The ``__info__`` JSON of an exported network (format, config, meta)."""
-    with np.load(path, allow_pickle=False) as z:
-        return json.loads(str(z["__info__"]))
+    return npz.info(path)
 
 
 __all__ = ["FORMAT", "N_ACTIONS", "N_EVENTS", "CloudNetConfig", "CloudNet", "CloudOut", "Encoder", "cloud_logits",

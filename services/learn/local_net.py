@@ -14,12 +14,12 @@ forward pass there must equal :meth:`LocalNet.step` to 1e-5 (tested).
 """
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import nn
+
+from . import npz
 
 N_ACTIONS = 5
 FORMAT = "cdc-local-gru/1"
@@ -110,18 +110,10 @@ def count(net: LocalNet) -> tuple[int, int]:
 
 def export_npz(net: LocalNet, path: str, meta: dict | None = None) -> None:
     """Every weight as float32 under a fixed name, plus the config and ``meta`` (command, seed,
-    wall time, training stage) as a JSON string."""
-    arrays = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in net.state_dict().items()}
-    info = {"format": FORMAT, "config": asdict(net.cfg), "meta": meta or {}}
-    np.savez_compressed(path, __info__=np.array(json.dumps(info)), **arrays)
+    wall time, training stage) as a JSON string (``services/learn/npz.py``)."""
+    npz.save(net, path, FORMAT, meta)
 
 
 def load_npz(path: str) -> LocalNet:
     """A torch network from an exported ``.npz`` (the inverse of :func:`export_npz`)."""
-    with np.load(path, allow_pickle=False) as z:
-        info = json.loads(str(z["__info__"]))
-        cfg = NetConfig(**info["config"])
-        net = LocalNet(cfg)
-        state = {k: torch.from_numpy(z[k]) for k in net.state_dict()}
-    net.load_state_dict(state)
-    return net
+    return npz.load(path, FORMAT, lambda cfg: LocalNet(NetConfig(**cfg)))
