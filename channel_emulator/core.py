@@ -1,7 +1,14 @@
 """The channel's step as pure calls, shared by batch mode and the channel process.
 
 ``begin(t, positions)`` -> UL grants; ``uplink(t, packets, late)`` -> delivered UL packets and
-the agents the cloud may answer; ``downlink(t, packets, late)`` -> delivered DL packets. The
+the agents the cloud may answer; ``downlink(t, packets, late, scores)`` -> delivered DL packets.
+
+DL grants come in one of two orders. By default the channel grants the top ``C_DL`` UL-delivered
+agents by instantaneous DL SNR right after the UL, and the cloud answers only those. With
+``defer_dl`` (a cloud controller that allocates, e.g. ``hybrid``) every UL-delivered agent is a
+candidate the cloud may answer; the cloud returns one score per agent with its DL batch and the
+channel grants the top ``C_DL`` by those scores (the same grant rule, ``AirInterface.dl_grants``)
+and drops the DL packets of the agents it did not grant. The
 FBL draws use one seeded generator in a fixed number of draws per step whatever arrives, so the
 channel process (deadlines off) reproduces batch mode exactly; a packet that misses its
 deadline is counted as ``lost_deadline`` and never as an FBL loss.
@@ -22,8 +29,9 @@ from .air import AirInterface
 
 
 class ChannelCore:
-    def __init__(self, grid: Grid, cfg, hidden_dim: int = 0):
+    def __init__(self, grid: Grid, cfg, hidden_dim: int = 0, defer_dl: bool = False):
         self.grid = grid
+        self.defer_dl = bool(defer_dl)
         self.fov = int(cfg.fov)
         overrides = dict(cfg.radio or {})
         # Scheduling sizes follow what the edges really send: controllers without recurrent
@@ -81,8 +89,13 @@ class ChannelCore:
                 s["lost_fbl"] += 1
         ul_mask = np.zeros(self.n, bool)
         ul_mask[list(delivered)] = True
-        self.dl = self.air.dl_grants(g, ul_mask, None)
-        answer = np.flatnonzero(self.dl.rbs > 0)
+        self._ul_mask = ul_mask
+        if self.defer_dl:
+            self.dl = None
+            answer = np.flatnonzero(ul_mask)  # candidates: the cloud's scores decide the grant
+        else:
+            self.dl = self.air.dl_grants(g, ul_mask, None)
+            answer = np.flatnonzero(self.dl.rbs > 0)
         self.answer = answer
         self._ul_attempts = {i for i in ids.tolist() if i in packets}
         self._ul_fail_deadline = {i for i in self._ul_attempts if i in late}
@@ -92,9 +105,15 @@ class ChannelCore:
                          "ul_lost_deadline": sorted(self._ul_fail_deadline)}
         return delivered, answer
 
-    def downlink(self, t: int, packets: dict[int, bytes] | None, late: set[int] | None = None) -> dict[int, bytes]:
-        """``packets`` None: the cloud's DL batch never arrived in time (every DL lost to the deadline)."""
+    def downlink(self, t: int, packets: dict[int, bytes] | None, late: set[int] | None = None,
+                 scores=None) -> dict[int, bytes]:
+        """``packets`` None: the cloud's DL batch never arrived in time (every DL lost to the deadline).
+        ``scores`` (N,): with ``defer_dl``, the cloud's DL scores (None: rank by DL SNR)."""
         late = set(late or ())
+        if self.defer_dl:
+            self.dl = self.air.dl_grants(self.grants, self._ul_mask, scores)
+            self.answer = np.flatnonzero(self.dl.rbs > 0)
+            self._rec_grants["dl_ids"] = self.answer.tolist()
         answer = self.answer
         pk = packets or {}
         bits = np.array(self.dl.bits, np.int64)

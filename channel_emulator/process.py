@@ -29,10 +29,12 @@ def _idle(node: Node) -> dict:
             return {"steps": 0, "bad_messages": node.bad_messages}
 
 
-def run_channel(node: Node, cfg, grid: Grid, timing: StepTiming, has_cloud: bool, hidden_dim: int = 0) -> dict:
+def run_channel(node: Node, cfg, grid: Grid, timing: StepTiming, has_cloud: bool, hidden_dim: int = 0,
+                defer_dl: bool = False) -> dict:
+    """``defer_dl``: the cloud ranks the DL candidates (its ``dltx`` carries ``scores``)."""
     if not has_cloud:
         return _idle(node)
-    return ChannelLoop(node, cfg, grid, timing, hidden_dim).run()
+    return ChannelLoop(node, cfg, grid, timing, hidden_dim, defer_dl).run()
 
 
 class ChannelLoop:
@@ -42,11 +44,11 @@ class ChannelLoop:
     deadline) -> ``downlink`` (DL FBL draws, DL batches to the edges, the step's counts). Messages
     for a later step wait in a buffer; those for a step already closed are dropped."""
 
-    def __init__(self, node: Node, cfg, grid: Grid, timing: StepTiming, hidden_dim: int = 0):
+    def __init__(self, node: Node, cfg, grid: Grid, timing: StepTiming, hidden_dim: int = 0, defer_dl: bool = False):
         from .core import ChannelCore
 
         self.node, self.keys, self.cfg, self.timing = node, node.keys, cfg, timing
-        self.core = ChannelCore(grid, cfg, hidden_dim=hidden_dim)
+        self.core = ChannelCore(grid, cfg, hidden_dim=hidden_dim, defer_dl=defer_dl)
         parts = edge_partition(cfg.agents, cfg.edge_processes)
         self.edge_of = np.zeros(cfg.agents, np.int64)
         for k, r in enumerate(parts):
@@ -69,8 +71,8 @@ class ChannelLoop:
             while True:
                 t, t0, want = self._state()
                 delivered, answer = self._uplink(t, t0, want)
-                dl = self._cloud(t, t0, delivered, answer)
-                self._downlink(t, want, dl)
+                dl, scores = self._cloud(t, t0, delivered, answer)
+                self._downlink(t, want, dl, scores)
         except _Quit:
             pass
         self.stats.update(self.core.link_totals())
@@ -165,14 +167,15 @@ class ChannelLoop:
             self.stats["ul_late_steps"] += 1
         return self.core.uplink(t, packets, late)
 
-    def _cloud(self, t: int, t0: int, delivered: dict, answer) -> dict | None:
-        """Delivered UL to the cloud; its DL batch if it comes before the cloud deadline."""
+    def _cloud(self, t: int, t0: int, delivered: dict, answer):
+        """Delivered UL to the cloud; its DL batch (and DL scores, when it allocates) if it comes
+        before the cloud deadline."""
         if "cloud" not in self.node.alive():
-            return None
+            return None, None
         sent = time.time_ns()
         self.node.publish(self.keys.ulrx, "ulrx", t=t, packets=delivered, answer=answer, sent_ns=sent)
         cloud_deadline = self.timing.deadline_ns(t0, "cloud")
-        dl_packets = None
+        dl_packets = scores = None
         while True:
             item = self._take("dltx", t)
             if item is not None:
@@ -180,6 +183,7 @@ class ChannelLoop:
                 self.stats["cloud_latency_s"].append((recv_ns - sent) / 1e9)
                 if cloud_deadline is None or recv_ns <= cloud_deadline:
                     dl_packets = {int(a): b for a, b in msg["packets"].items()}
+                    scores = _scores(msg.get("scores"), self.cfg.agents)
                 break
             if "cloud" not in self.node.alive():
                 break
@@ -189,11 +193,11 @@ class ChannelLoop:
             self._pump(min(wait, 0.05))
         if dl_packets is None and len(answer):
             self.stats["cloud_late_steps"] += 1
-        return dl_packets
+        return dl_packets, scores
 
-    def _downlink(self, t: int, want: set[int], dl_packets: dict | None) -> None:
+    def _downlink(self, t: int, want: set[int], dl_packets: dict | None, scores=None) -> None:
         """DL FBL draws, one DL batch per granted edge, the step's counts and record."""
-        out = self.core.downlink(t, dl_packets)
+        out = self.core.downlink(t, dl_packets, scores=scores)
         if not self.timing.lockstep:
             time.sleep(self.timing.air_s)
         per_edge: dict[int, dict] = {k: {} for k in want}
@@ -227,6 +231,18 @@ def _warm(grid: Grid, cfg, hidden_dim: int, n: int) -> None:
     ul_ids, _ = core.begin(0, pos)
     core.uplink(0, {int(i): bytes(16) for i in ul_ids}, set())
     core.downlink(0, None)
+
+
+def _scores(raw, n: int) -> np.ndarray | None:
+    """The cloud's DL scores from the wire: (N,) finite numbers, else None (rank by SNR; the
+    message was malformed, which the cloud never sends)."""
+    if raw is None:
+        return None
+    try:
+        s = np.asarray(raw, np.float64)
+    except (TypeError, ValueError):
+        return None
+    return s if s.shape == (n,) else None
 
 
 class _Quit(Exception):

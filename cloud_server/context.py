@@ -89,7 +89,7 @@ from services.mapf.fields import FieldCache
 from services.mapf.grid import BACK, SIDES, Grid
 from services.mapf.kernel import kernel_step
 from services.radio.fbl import fbl_loss, mean_success_rayleigh
-from services.radio.messages import ul_bits
+from services.radio.messages import dl_bits, ul_bits
 from services.radio.snr_field import SnrField
 
 from .mirror import CloudObserver, Mirror, masked_softmax
@@ -148,15 +148,20 @@ class PerMap:
     1 on obstacles. Rows are filled on first use (:meth:`ensure`)."""
 
     def __init__(self, field: SnrField, hidden_dim: int, rbs: int = 1, fading: bool | None = None,
-                 max_peers: int = 48, step_db: float = 0.1):
+                 max_peers: int = 48, step_db: float = 0.1, link: str = "ul"):
+        """``link = "dl"``: the same table for DL packets (``dl_bits`` of the radio's DL payload at
+        the cell's large-scale DL SNR): ``1 - table`` is the cloud's predicted DL success p_DL."""
         cfg = field.config
+        if link not in ("ul", "dl"):
+            raise ValueError(f"link: 'ul' or 'dl', got {link!r}")
+        self.link = link
         self.field, self.hidden_dim, self.rbs = field, int(hidden_dim), int(rbs)
         self.fading = bool(cfg.fading if fading is None else fading)
         self.n_total = self.rbs * cfg.rb_channel_uses
         self.log_term = bool(cfg.log_term)
         self.max_peers = int(max_peers)
         self._free = ~field.grid.obstacles.ravel()
-        snr_db = np.asarray(field.snr_ul_db, np.float64)
+        snr_db = np.asarray(field.snr_ul_db if link == "ul" else field.snr_dl_db, np.float64)
         self._snr_db_free = snr_db[self._free]
         lo, hi = (float(self._snr_db_free.min()), float(self._snr_db_free.max())) if self._free.any() else (0.0, 0.0)
         self._grid_db = np.arange(lo, hi + step_db, step_db) if hi > lo else np.array([lo, lo + step_db])
@@ -164,6 +169,8 @@ class PerMap:
         self._done = np.zeros(self.max_peers + 1, bool)
 
     def bits(self, peers: int) -> int:
+        if self.link == "dl":
+            return dl_bits(int(peers), self.field.config.dl_payload)
         return ul_bits(int(peers), self.hidden_dim)
 
     def _row(self, p: int) -> np.ndarray:

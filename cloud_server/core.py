@@ -64,6 +64,17 @@ def dl_packets(t: int, controller: CloudController, view: CloudView, peers_of: d
     return out
 
 
+def dl_batch(t: int, controller: CloudController, view: CloudView,
+             peers_of: dict[int, np.ndarray]) -> tuple[dict[int, bytes], np.ndarray | None]:
+    """The cloud's answer to one step: the DL packets (:func:`dl_packets`) and, for a controller
+    that allocates the DL itself (``allocates``, e.g. ``hybrid``), its (N,) DL scores, by which
+    the channel grants the top ``C_DL`` candidates; None lets the channel rank by DL SNR."""
+    out = dl_packets(t, controller, view, peers_of)
+    if not getattr(controller, "allocates", False) or not out:
+        return out, None
+    return out, np.asarray(controller.dl_scores(), np.float64)
+
+
 def ul_peers(ul: dict[int, bytes]) -> dict[int, np.ndarray]:
     out = {}
     for a, data in ul.items():

@@ -16,7 +16,7 @@ from services.bus.node import Node
 from services.mapf.grid import Grid
 from services.mapf.heuristics import DistanceCache
 
-from .core import Belief, dl_packets, ul_peers
+from .core import Belief, dl_batch, dl_packets, ul_peers
 
 
 def subscriptions(keys) -> tuple[str, ...]:
@@ -59,9 +59,10 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
             ans = np.asarray(m["answer"], np.int64)
             answer[ans[(ans >= 0) & (ans < num_agents)]] = True
             view = belief.view(t, goals[t], reported, answer)
-            out = dl_packets(t, controller, view, ul_peers(ul))
+            out, scores = dl_batch(t, controller, view, ul_peers(ul))
             compute = time.perf_counter() - c0
-            node.publish(keys.dltx, "dltx", t=t, packets=out, compute_s=compute, sent_ns=time.time_ns())
+            node.publish(keys.dltx, "dltx", t=t, packets=out, compute_s=compute, sent_ns=time.time_ns(),
+                         scores=None if scores is None else scores.tolist())
             stats["compute_s"].append(compute)
             stats["bad_ul"] += bad
             stats["steps"] += 1
@@ -82,6 +83,8 @@ def _warm(controller) -> None:
 
     g = empty_map(4, 4)
     controller.reset(g, 2, DistanceCache(g), 0)
+    d_h = int(getattr(controller, "hidden_dim", 0) or 0)  # a controller reading hidden states gets zeros
     view = CloudView(t=0, positions=np.array([0, 15]), last_seen=np.zeros(2, np.int64), goals=np.array([15, 0]),
-                     reported=np.ones(2, bool), answer=np.ones(2, bool))
+                     reported=np.ones(2, bool), answer=np.ones(2, bool),
+                     hidden=np.zeros((2, d_h), np.float32) if d_h else None)
     dl_packets(0, controller, view, {})

@@ -13,11 +13,12 @@ FAMILIES = [
     ("services.cli.bench_service", "add_bench_service"),
     ("services.cli.bench_api", "add_bench_api"),
     ("services.cli.bench_local", "add_bench_local"),
+    ("services.cli.bench_hybrid", "add_bench_hybrid"),
 ]
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks (sim, radio, pibt, odrm, service, api, local)")
+    p = sub.add_parser("bench", help="benchmarks (sim, radio, pibt, odrm, service, api, local, hybrid)")
     bsub = p.add_subparsers(dest="bench", metavar="BENCH")
     bsub.required = True
     for mod, fn in FAMILIES:  # every family exists: a missing module or function is an error

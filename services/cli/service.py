@@ -83,7 +83,7 @@ def cmd_channel(args) -> int:
     hidden_dim = hidden_dim_of(CONTROLLERS[cfg.edge_controller].make_edge())  # what the edges upload
     stats = {}
     try:
-        stats = run_channel(node, cfg, grid, timing, spec.cloud is not None, hidden_dim)
+        stats = run_channel(node, cfg, grid, timing, spec.cloud is not None, hidden_dim, spec.allocates_dl)
     finally:
         _finish(node, session, "channel", stats)
     return 0
@@ -104,7 +104,7 @@ def cmd_cloud(args) -> int:
     hidden_dim = hidden_dim_of(CONTROLLERS[cfg.edge_controller].make_edge())  # the belief keeps what edges upload
     stats = {}
     try:
-        stats = run_cloud(node, spec.make_cloud(tau_ms=cfg.tau_ms), grid, cfg.agents, cfg.seed, cfg.steps,
+        stats = run_cloud(node, spec.make_cloud(cfg), grid, cfg.agents, cfg.seed, cfg.steps,
                           hidden_dim=hidden_dim)
     finally:
         _finish(node, session, "cloud", _lite(stats))

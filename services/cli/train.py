@@ -11,7 +11,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-STAGES = {"bc": ("services.train.bc_local", "BCConfig"), "ac": ("services.train.ac_local", "ACConfig")}
+STAGES = {"bc": ("services.train.bc_local", "BCConfig"), "ac": ("services.train.ac_local", "ACConfig"),
+          "cloud": ("services.train.cloud", "CloudConfig")}
 
 
 def _config_class(stage: str):
@@ -63,8 +64,6 @@ def build_config(stage: str, pairs: dict[str, str]):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    if args.policy != "local":
-        raise ValueError(f"policy: only 'local' is trained here, got {args.policy!r}")
     pairs = {}
     rest = list(args.overrides)
     quiet = "--quiet" in rest
@@ -81,24 +80,29 @@ def cmd_train(args: argparse.Namespace) -> int:
             k, v = flag[2:], rest.pop(0)
         pairs[k.replace("-", "_")] = v
     stage = pairs.pop("stage", None)
-    if stage not in STAGES:
-        raise ValueError(f"--stage: must be one of {', '.join(sorted(STAGES))}, got {stage!r}")
+    if args.policy == "cloud":
+        if stage not in (None, "cloud"):
+            raise ValueError(f"--stage: the cloud policy has one stage, got {stage!r}")
+        stage = "cloud"
+    elif stage not in ("bc", "ac"):
+        raise ValueError(f"--stage: must be one of ac, bc, got {stage!r}")
     cfg = build_config(stage, pairs)
     mod, _ = _config_class(stage)
     if getattr(cfg, "init", None):
         from pathlib import Path
 
         if not Path(cfg.init).is_file():
-            raise ValueError(f"--init: checkpoint {cfg.init} not found (train the bc stage first, or --init none)")
+            raise ValueError(f"--init: checkpoint {cfg.init} not found" +
+                             (" (train the bc stage first, or --init none)" if stage != "cloud" else ""))
     mod.train(cfg, progress=not quiet)
     return 0
 
 
 def register(sub) -> None:
-    p = sub.add_parser("train", help="train the learned local policy (behaviour cloning, actor-critic)",
-                       description="cdc train local --stage bc|ac [--FIELD VALUE ...]: every field of the stage's "
-                                   "config dataclass is a flag (see services/train/*.py)")
-    p.add_argument("policy", choices=["local"])
+    p = sub.add_parser("train", help="train the learned policies (local: BC, actor-critic; cloud: the residual)",
+                       description="cdc train local --stage bc|ac [--FIELD VALUE ...] | cdc train cloud [--FIELD VALUE "
+                                   "...]: every field of the stage's config dataclass is a flag (services/train/*.py)")
+    p.add_argument("policy", choices=["local", "cloud"])
     p.add_argument("overrides", nargs=argparse.REMAINDER, metavar="--stage bc|ac [--quiet] [--FIELD VALUE ...]",
                    help="the stage, --quiet for no progress bar, and config fields")
     p.set_defaults(func=cmd_train)

@@ -21,8 +21,22 @@ class ControllerSpec:
     def make_edge(self):
         return _load(self.edge)()
 
-    def make_cloud(self, **kwargs):
-        return None if self.cloud is None else _load(self.cloud)(**kwargs)
+    def make_cloud(self, run=None, **kwargs):
+        """The cloud controller; ``run`` (a RunConfig) gives its ``tau_ms`` and, to a controller
+        that models the radio (``configure``), the run's radio settings."""
+        if self.cloud is None:
+            return None
+        if run is not None:
+            kwargs.setdefault("tau_ms", run.tau_ms)
+        ctl = _load(self.cloud)(**kwargs)
+        if run is not None and hasattr(ctl, "configure"):
+            ctl.configure(run)
+        return ctl
+
+    @property
+    def allocates_dl(self) -> bool:
+        """The cloud side ranks the DL candidates itself (the channel then defers its DL grant)."""
+        return self.cloud is not None and bool(getattr(_load(self.cloud), "allocates", False))
 
 
 def _load(ref: str):
@@ -47,6 +61,12 @@ _ALL = [
                    "paper's communication-aware ODrM*+A* baseline (eq. 14)"),
     ControllerSpec("pibt", "edge_agent.local_astar:LocalAStar", "cloud_server.pibt_controller:PibtController",
                    "cloud: priority inheritance with backtracking over connected agents"),
+    ControllerSpec("hybrid", "edge_agent.local_gru:LocalGru", "cloud_server.hybrid:Hybrid",
+                   "the paper's method: local-gru on board, the cloud's residual Δℓ and event-aware DL allocation"),
+    ControllerSpec("hybrid-snr", "edge_agent.local_gru:LocalGru", "cloud_server.hybrid:HybridSnr",
+                   "hybrid with the DL granted by SNR rank instead of the event-aware score (same checkpoint)"),
+    ControllerSpec("hybrid-noeem", "edge_agent.local_gru:LocalGru", "cloud_server.hybrid:HybridNoEem",
+                   "ablation: the cloud residual without the event estimator and the belief (own checkpoint)"),
 ]
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from channel_emulator.core import ChannelCore
-from cloud_server.core import Belief, dl_packets, ul_peers
+from cloud_server.core import Belief, dl_batch, ul_peers
 from edge_agent import core as edge
 from services.mapf.controller import Observation
 from services.mapf.grid import Grid
@@ -53,8 +53,9 @@ class CloudLink:
         if hidden_dim is None:
             hidden_dim = edge.hidden_dim(CONTROLLERS[cfg.edge_controller].make_edge())
         self.hidden_dim = int(hidden_dim)
-        self.channel = ChannelCore(grid, cfg, hidden_dim=self.hidden_dim)
-        self.cloud = CONTROLLERS[cfg.controller].make_cloud(tau_ms=cfg.tau_ms) if cloud is None else cloud
+        self.cloud = CONTROLLERS[cfg.controller].make_cloud(cfg) if cloud is None else cloud
+        self.channel = ChannelCore(grid, cfg, hidden_dim=self.hidden_dim,
+                                   defer_dl=bool(getattr(self.cloud, "allocates", False)))
         self.cloud.reset(grid, cfg.agents, cache, cfg.seed)
         self.belief = Belief(cfg.agents, self.hidden_dim or None)
         self.totals = empty_packets()
@@ -74,8 +75,10 @@ class CloudLink:
         answer_mask = np.zeros(n, bool)
         answer_mask[answer] = True
         view = self.belief.view(t, obs.goals if goals is None else goals, reported, answer_mask)
-        dl = dl_packets(t, self.cloud, view, ul_peers(delivered_ul))
-        delivered_dl = ch.downlink(t, dl)
+        dl, scores = dl_batch(t, self.cloud, view, ul_peers(delivered_ul))
+        delivered_dl = ch.downlink(t, dl, scores=scores)
+        answer_mask = np.zeros(n, bool)
+        answer_mask[ch.answer] = True  # the DL grants (after the cloud's scores when it allocates)
         cloud_logits, got = edge.dl_logits(obs, delivered_dl, self.cloud.mode)
         final = edge.final_logits(local, cloud_logits, got, self.cloud.mode)
         counts = ch.step_counts()

@@ -63,7 +63,7 @@ def edge_argv(cfg, config_path: str, endpoint: str, run_id: str, edge_index: int
     """Arguments for ``python -m edge_agent`` resolved from a run config (the top floor knows the
     controller registry; the edge gets only the class to run and how the cloud answers)."""
     spec = CONTROLLERS[cfg.controller]
-    cloud = spec.make_cloud(tau_ms=cfg.tau_ms) if spec.cloud else None
+    cloud = spec.make_cloud(cfg) if spec.cloud else None
     timing = timing_for(cfg)
     local = CONTROLLERS[cfg.edge_controller].edge  # --local, else the controller's own
     argv = ["--endpoint", endpoint, "--run-id", run_id, "--config", config_path, "--edge-index", str(edge_index),

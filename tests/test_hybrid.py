@@ -1,0 +1,167 @@
+"""The ``hybrid`` controller end to end: the residual on the local policy, the channel granting
+the DL by the cloud's scores, the ablation's context, training determinism, bad input."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from channel_emulator.core import ChannelCore
+from channel_emulator.process import _scores
+from cloud_server.context import channel_names
+from cloud_server.hybrid import Hybrid, HybridNoEem, belief_channels
+from services.learn import cloud_net
+from services.runner.batch import BatchRun
+from services.runner.config import RunConfig
+from services.runner.controllers import CONTROLLERS
+
+MAP = "gen:random:24x24:0.15:seed=3"
+
+
+@pytest.fixture(scope="module")
+def zero_net(tmp_path_factory):
+    """An untrained cloud network: Δℓ ≡ 0 (the residual head's last layer is zero)."""
+    path = tmp_path_factory.mktemp("cloud") / "zero.npz"
+    cloud_net.export_npz(cloud_net.CloudNet(cloud_net.CloudNetConfig.for_channels(channel_names(3))), str(path))
+    return path
+
+
+def _trace(cfg: RunConfig, cloud=None):
+    run = BatchRun(cfg, cloud=cloud)
+    pos, links = [], []
+    summary = run.run(on_step=lambda rec: (pos.append(rec.positions.copy()), links.append(rec.link)))
+    return summary, np.stack(pos), links
+
+
+def _hybrid(cls, cfg: RunConfig, **kw):
+    c = cls(**kw)
+    c.configure(cfg)
+    return c
+
+
+@pytest.mark.parametrize("cls", [Hybrid, HybridNoEem])
+def test_a_zero_residual_gives_exactly_local_gru(zero_net, cls):
+    base = dict(map=MAP, agents=24, steps=30, seed=4, rch=0.75)
+    local, pos_local, _ = _trace(RunConfig(controller="local-gru", **base))
+    cfg = RunConfig(controller=cls.name, **base)
+    hyb, pos_hyb, links = _trace(cfg, _hybrid(cls, cfg, weights=zero_net))
+    assert sum(int(li.connected.sum()) for li in links) > 50  # residuals really arrived, and changed nothing
+    assert np.array_equal(pos_local, pos_hyb)
+    assert hyb["tnct"] == local["tnct"] > 0 and hyb["events"] == local["events"]
+
+
+def _core(c_dl: int, n: int = 12, seed: int = 1):
+    cfg = RunConfig(map=MAP, agents=n, steps=5, seed=seed, rch=1.0, channel="ideal", radio={"c_dl": c_dl})
+    from services.mapf.maps import resolve_map
+
+    grid = resolve_map(MAP)
+    return ChannelCore(grid, cfg, hidden_dim=0, defer_dl=True), grid
+
+
+def test_the_deferred_dl_grant_follows_the_cloud_scores_within_c_dl():
+    core, grid = _core(c_dl=4)
+    pos = np.asarray(grid.free_cells[:12], np.int64)
+    rng = np.random.default_rng(0)
+    for t in range(5):
+        ul_ids, _ = core.begin(t, pos)
+        delivered, candidates = core.uplink(t, {int(i): bytes(20) for i in ul_ids})
+        assert set(candidates.tolist()) == set(delivered)  # every delivered UL is a DL candidate
+        scores = rng.random(12)
+        dl = {int(i): bytes(10) for i in candidates}
+        got = core.downlink(t, dl, scores=scores)
+        want = sorted(candidates[np.argsort(-scores[candidates], kind="stable")][:4].tolist())
+        assert sorted(core.answer.tolist()) == want and sorted(got) == want  # ideal channel: all arrive
+        assert core.step_record()[0]["dl_ids"] == core.answer.tolist()
+        assert core.step_counts()["dl"]["attempted"] == 4  # the ungranted DL packets never went on the air
+    again, _ = _core(c_dl=4)
+    ul_ids, _ = again.begin(0, pos)
+    again.uplink(0, {int(i): bytes(20) for i in ul_ids})
+    assert again.downlink(0, {int(i): bytes(10) for i in ul_ids}, scores=np.arange(12.0)).keys() == {8, 9, 10, 11}
+
+
+def test_malformed_scores_from_the_wire_fall_back_to_the_snr_rank():
+    assert _scores(None, 3) is None
+    assert _scores([1.0, 2.0], 3) is None
+    assert _scores("x", 3) is None
+    assert np.array_equal(_scores([1, 2, 3], 3), [1.0, 2.0, 3.0])
+
+
+def test_hybrid_grants_the_dl_to_its_top_scores_and_the_snr_variant_does_not_defer(zero_net):
+    base = dict(map=MAP, agents=24, steps=12, seed=2, rch=1.0, radio={"c_dl": 3})
+    cfg = RunConfig(controller="hybrid", **base)
+    cloud = _hybrid(Hybrid, cfg, weights=zero_net)
+    seen = []
+
+    def check(rec):
+        granted = np.flatnonzero(rec.link.dl_granted)
+        assert len(granted) <= 3
+        if cloud.last is not None and len(cloud.last["agents"]) > 3:
+            s = cloud._scores
+            cand = cloud.last["agents"]
+            top = np.sort(cand[np.argsort(-s[cand], kind="stable")][:3])
+            assert np.array_equal(granted, top)
+            seen.append(1)
+
+    run = BatchRun(cfg, cloud=cloud)
+    assert run.link.channel.defer_dl
+    run.run(on_step=check)
+    assert seen
+    assert CONTROLLERS["hybrid"].allocates_dl and not CONTROLLERS["hybrid-snr"].allocates_dl
+    snr = RunConfig(controller="hybrid-snr", **base)
+    from cloud_server.hybrid import HybridSnr
+
+    assert not BatchRun(snr, cloud=_hybrid(HybridSnr, snr, weights=zero_net)).link.channel.defer_dl
+
+
+def test_noeem_context_has_no_belief_and_hybrid_gates_it(zero_net):
+    cfg = RunConfig(controller="hybrid", map=MAP, agents=24, steps=6, seed=1, rch=1.0)
+    for cls in (Hybrid, HybridNoEem):
+        cloud = _hybrid(cls, cfg, weights=zero_net)
+        xs = []
+        BatchRun(cfg, cloud=cloud).run(on_step=lambda rec: xs.append(None if cloud.last is None else cloud.last["x"]))
+        x = np.concatenate([v for v in xs if v is not None])
+        zero = belief_channels(channel_names(3))
+        assert zero == [4, 5, 6, 7, 8, 9]
+        if cls is HybridNoEem:
+            assert not x[:, zero].any() and x[:, 3].any()
+        else:
+            assert x[:, zero].any()
+
+
+def test_a_missing_cloud_checkpoint_is_a_one_line_error(tmp_path):
+    env = {"CDC_HYBRID_WEIGHTS": str(tmp_path / "none.npz")}
+    import os
+
+    p = subprocess.run([sys.executable, "-m", "services.cli", "run", "--map", MAP, "--agents", "4", "--steps", "2",
+                        "--controller", "hybrid"], capture_output=True, text=True, env={**os.environ, **env},
+                       timeout=120)
+    assert p.returncode != 0
+    lines = [ln for ln in p.stderr.strip().splitlines() if ln]
+    assert len(lines) == 1 and "none.npz" in lines[0] and "Traceback" not in p.stderr
+
+
+def test_a_seeded_two_iteration_cloud_training_is_deterministic(tmp_path):
+    from services.train.cloud import CloudConfig, train
+
+    outs = []
+    for k in range(2):
+        cfg = CloudConfig(maps=(MAP,), agents=(12,), rch=(0.5, 1.0), steps=32, rollout=16, iterations=2,
+                          eval_every=2, eval_cells=(f"{MAP}/12",), eval_seeds=(1,), eem_rollouts=4, eem_horizon=3,
+                          eem_every=2, out=str(tmp_path / f"r{k}"))
+        outs.append(train(cfg, progress=False))
+        assert (tmp_path / f"r{k}" / "hybrid.npz").exists()
+    a = cloud_net.load_npz(str(tmp_path / "r0" / "hybrid.npz")).state_dict()
+    b = cloud_net.load_npz(str(tmp_path / "r1" / "hybrid.npz")).state_dict()
+    assert all(torch_equal(a[k], b[k]) for k in a)
+    assert any(bool((a[k] != 0).any()) for k in a if k.startswith("actor2"))  # the residual moved off zero
+    drop = ("wall_s",)
+    assert {k: v for k, v in outs[0].items() if k not in drop} == {k: v for k, v in outs[1].items() if k not in drop}
+    assert outs[0]["eval/" + f"{MAP}/12"] > 0
+
+
+def torch_equal(x, y) -> bool:
+    import torch
+
+    return bool(torch.equal(x, y))
