@@ -42,6 +42,7 @@ import numpy as np
 from services.mapf.grid import Grid
 from services.radio.config import RadioConfig
 from services.radio.fbl import fbl_success
+from services.radio.grant import grant
 
 from .risk import RiskCentres, risk_centres
 
@@ -404,15 +405,9 @@ class TopScoreDl:
         el = np.asarray(eligible, dtype=bool)
         if s.shape != el.shape:
             raise SchedulerError(f"scores: shape {s.shape} does not match {el.shape} agents")
-        rbs = np.zeros(s.shape[0], np.int64)
-        slots = max(0, int(budget)) // self.rbs_per_grant
-        cand = np.flatnonzero(el)
-        if slots == 0 or cand.size == 0:
-            return rbs
-        key = np.where(np.isnan(s[cand]), -np.inf, s[cand])
-        pick = cand[np.argsort(-key, kind="stable")[:slots]]
-        rbs[pick] = self.rbs_per_grant
-        return rbs
+        b = max(0, int(budget))
+        m = np.full(s.shape[0], self.rbs_per_grant, np.int64)
+        return grant(s, el, m, b // self.rbs_per_grant, b).rbs  # the one grant rule (services.radio.grant)
 
 
 DL_ALLOCATORS: dict[str, type] = {"top-score": TopScoreDl}

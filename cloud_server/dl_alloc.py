@@ -25,7 +25,8 @@ inner loop is compiled with numba, as the context's kernels are).
   others treat their footprints as obstacles), so refinements matter most further down.
   ``kappa=None``: φ = 1.
 
-**Grant rule** (:func:`grant`, shared by both allocators): candidates are the agents whose UL was
+**Grant rule** (:func:`services.radio.grant.grant`: one copy, the channel enforces the same rule
+with the cloud's scores): candidates are the agents whose UL was
 delivered this step (``eligible``); they are ranked by key descending, ties by agent id ascending
 (a stable sort), NaN keys last; walking the ranking, an agent is granted when fewer than ``C_DL``
 are granted and its ``m_i`` RBs still fit the budget; one that does not fit is skipped and the walk
@@ -62,6 +63,8 @@ from typing import TYPE_CHECKING
 
 import numba as nb
 import numpy as np
+
+from services.radio.grant import DlGrant, grant
 
 from .events import EVENTS
 
@@ -144,39 +147,6 @@ class DlInputs:
         if r.shape != (n,) or not np.issubdtype(r.dtype, np.integer) or (r < 1).any():
             raise ValueError(f"rbs: ({n},) integers >= 1")
         return self
-
-
-@dataclass
-class DlGrant:
-    granted: np.ndarray  # (N,) bool
-    rbs: np.ndarray  # (N,) int64: m_i where granted, else 0
-    key: np.ndarray  # (N,) float64 ranking key (the score, or p_DL)
-    order: np.ndarray  # candidate ids in rank order
-
-
-def grant(key: np.ndarray, eligible: np.ndarray, rbs: np.ndarray, c_dl: int, rb_budget: int,
-          positive_only: bool = False) -> DlGrant:
-    """The shared grant rule (module doc): rank eligible agents by ``key`` (desc, ties by id, NaN
-    last), grant while ``< c_dl`` granted and the RBs fit ``rb_budget``, skipping what does not fit."""
-    key = np.asarray(key, np.float64)
-    el = np.asarray(eligible, bool)
-    m = np.asarray(rbs, np.int64)
-    n = key.shape[0]
-    if c_dl < 0 or rb_budget < 0:
-        raise ValueError(f"c_dl, rb_budget: must be >= 0, got {c_dl} and {rb_budget}")
-    cand = np.flatnonzero(el & (key > 0) if positive_only else el)
-    k = np.where(np.isnan(key[cand]), -np.inf, key[cand])
-    order = cand[np.argsort(-k, kind="stable")]  # cand is ascending: ties keep id order
-    granted = np.zeros(n, bool)
-    used = cnt = 0
-    for i in order:
-        if cnt >= c_dl:
-            break
-        if used + m[i] <= rb_budget:
-            granted[i] = True
-            used += int(m[i])
-            cnt += 1
-    return DlGrant(granted, np.where(granted, m, 0), key, order)
 
 
 class ScoreDl:
