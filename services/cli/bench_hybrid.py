@@ -60,10 +60,11 @@ def checkpoints(needed=("hybrid", "hybrid-noeem")) -> dict:
 
 def episode(job: dict) -> dict:
     """One batch episode; the cloud's plan calls are timed."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
+    from threadpoolctl import threadpool_limits
 
     torch.set_num_threads(1)
+    threadpool_limits(1)  # BLAS one thread: spinning pools on shared cores cost several times the work
     from services.runner.batch import BatchRun
     from services.runner.config import RunConfig
 

@@ -116,6 +116,10 @@ class Launch:
         log = open(self.run_dir / f"{name.replace('/', '-')}.log", "ab")
         env = dict(env if env is not None else os.environ if self._env is None else self._env)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        # One BLAS/OpenMP thread per process: dozens of processes share the host's cores, and a
+        # spinning 2-thread pool under contention made the edge's NumPy GRU several times slower.
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            env.setdefault(var, "1")
         if not env.get("ZENOH_RUNTIME", "x").strip():
             env.pop("ZENOH_RUNTIME")
         self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,

@@ -293,6 +293,11 @@ def train(cfg: CloudConfig, progress: bool = True) -> dict:
         raise ValueError(f"steps: must be a multiple of rollout ({cfg.rollout}), got {cfg.steps}")
     seed_everything(cfg.seed, cfg.threads)
     torch.use_deterministic_algorithms(True)
+    from threadpoolctl import threadpool_limits
+
+    # BLAS (the edge's NumPy GRU, the context's matmuls) one thread too: two spinning OpenMP pools on
+    # two shared cores cost more than they give (the same effect as torch's, docs/local_policy.md).
+    threadpool_limits(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
