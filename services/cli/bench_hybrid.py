@@ -9,11 +9,12 @@ beside the marginal means with 95 % t-intervals. Parts (each a list of cells):
   map and N) on every map and N.
 - ``ablation``: ``hybrid-noeem`` at r_ch = 0.5 on every map and N.
 - ``allocator``: ``hybrid`` (the event-aware score) vs ``hybrid-snr`` (SNR rank) at r_ch ∈
-  {0.25, 0.5} with a DL budget that binds: ``C_DL = max(1, round(dl_share · K_o))`` RBs
+  {0.25, 0.5}, N in ``--allocator-agents`` (default 64, 128), with a DL budget that binds: ``C_DL = max(1, round(dl_share · K_o))`` RBs
   (``--dl-share``, default 0.25; with the default budget C_DL = K_o every UL-delivered agent gets
   its DL, since a hidden-state UL loses ~half its packets, and no allocator could differ).
 - ``timing``: the cloud's compute per step (the wall time of ``plan``, context build included),
-  at N = 256, r_ch = 1, on random-32-32-20 and random-64-64-20: ``hybrid`` and ``odrm-astar``
+  at N = 256, r_ch = 1, on random-32-32-20 and random-64-64-20, 3 seeds of ``--timing-steps``
+  (default 32) steps: ``hybrid`` and ``odrm-astar``
   with its budget ``--timing-tau-ms`` (default 1000 ms: the 20 ms default caps ODrM*'s time by
   construction and would hide how it grows with the map).
 
@@ -108,7 +109,8 @@ def _key(job: dict, ckpt: dict) -> str:
     return json.dumps(k, sort_keys=True)
 
 
-def jobs_for(parts, maps, agents, rch, seeds, steps, maps_dir, dl_share, timing_tau_ms) -> list[dict]:
+def jobs_for(parts, maps, agents, rch, seeds, steps, maps_dir, dl_share, timing_tau_ms, timing_steps=32,
+             allocator_agents=(64, 128)) -> list[dict]:
     from services.radio.config import RadioConfig
 
     base = dict(steps=steps, maps_dir=maps_dir)
@@ -127,7 +129,7 @@ def jobs_for(parts, maps, agents, rch, seeds, steps, maps_dir, dl_share, timing_
                 if "ablation" in parts:
                     out.append(dict(cell, part="grid", controller="hybrid-noeem", rch=0.5))
                     out.append(dict(cell, part="grid", controller="hybrid", rch=0.5))
-                if "allocator" in parts:
+                if "allocator" in parts and n in allocator_agents:
                     for r in (0.25, 0.5):
                         k_o = RadioConfig().budgets(n, r)[0]
                         c_dl = max(1, int(round(dl_share * k_o)))
@@ -136,7 +138,7 @@ def jobs_for(parts, maps, agents, rch, seeds, steps, maps_dir, dl_share, timing_
     if "timing" in parts:
         for m in ("random-32-32-20", "random-64-64-20"):
             for s in seeds[:3]:
-                cell = dict(base, map=m, agents=256, seed=s, rch=1.0, part="timing")
+                cell = dict(base, map=m, agents=256, seed=s, rch=1.0, part="timing", steps=timing_steps)
                 out.append(dict(cell, controller="hybrid"))
                 out.append(dict(cell, controller="odrm-astar", tau_ms=float(timing_tau_ms)))
     seen, uniq = set(), []
@@ -364,8 +366,17 @@ def cmd_bench_hybrid(args: argparse.Namespace) -> int:
         raise UsageError(f"--workers: >= 1, got {args.workers}")
     for m in maps:
         resolve_map(m, args.maps_dir)
-    seeds = list(range(args.seeds))
-    jobs = jobs_for(parts, maps, agents, rch, seeds, args.steps, args.maps_dir, args.dl_share, args.timing_tau_ms)
+    if args.first_seed < 0:
+        raise UsageError(f"--first-seed: >= 0, got {args.first_seed}")
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    try:
+        alloc_n = tuple(int(s) for s in args.allocator_agents.split(",") if s)
+    except ValueError:
+        raise UsageError(f"--allocator-agents: comma-separated integers, got {args.allocator_agents!r}") from None
+    if args.timing_steps < 2:
+        raise UsageError(f"--timing-steps: >= 2, got {args.timing_steps}")
+    jobs = jobs_for(parts, maps, agents, rch, seeds, args.steps, args.maps_dir, args.dl_share, args.timing_tau_ms,
+                    args.timing_steps, alloc_n)
     if args.only:
         keep = set(s for s in args.only.split(",") if s)
         jobs = [j for j in jobs if j["controller"] in keep]
@@ -391,10 +402,13 @@ def add_bench_hybrid(bsub) -> None:
     p.add_argument("--agents", default="64,128,256")
     p.add_argument("--rch", default="0,0.25,0.5,0.75,1")
     p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--first-seed", type=int, default=0, help="seeds first .. first+S-1 (model selection: 100)")
     p.add_argument("--steps", type=int, default=128)
     p.add_argument("--parts", default="grid,ablation,allocator,timing")
     p.add_argument("--dl-share", type=float, default=0.25, help="allocator part: C_DL = round(share * K_o) RBs")
     p.add_argument("--timing-tau-ms", type=float, default=1000.0, help="timing part: odrm-astar's plan budget")
+    p.add_argument("--timing-steps", type=int, default=32, help="timing part: steps per episode (3 seeds)")
+    p.add_argument("--allocator-agents", default="64,128", help="allocator part: the N it runs at")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--only", default=None, help="run only these controllers' episodes (e.g. to fill the cache)")
     p.add_argument("--cache", default="runs/bench-hybrid/cells.jsonl")
