@@ -125,6 +125,13 @@ class Hybrid:
         self._scores = np.zeros(self.n)
         self.times = []
 
+    def warm_tables(self) -> None:
+        """Fill the PER and p_DL tables for every FOV peer count now (~1.4 s) instead of ~25 ms per
+        new packet size during the run: the cloud process calls it before step 0, so the first
+        steps' DLs are not lost to the cloud deadline. Batch mode fills them lazily."""
+        self.builder.per.warm()
+        self.p_dl_map.warm()
+
     # ------------------------------------------------------------------ the step
     def context(self, view: CloudView):
         """The fused, gated crops of the agents planned at this step: (Context, x)."""

@@ -31,6 +31,8 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
     keys = node.keys
     _warm(controller)
     controller.reset(grid, num_agents, DistanceCache(grid), seed)
+    if hasattr(controller, "warm_tables"):
+        controller.warm_tables()  # per-map tables (hybrid's PER / p_DL) before step 0, not against its deadlines
     belief = Belief(num_agents, int(hidden_dim) or None)
     for key in subscriptions(keys):
         node.subscribe(key)
