@@ -13,8 +13,9 @@ beside the marginal means with 95 % t-intervals. Parts (each a list of cells):
   (``--dl-share``, default 0.25; with the default budget C_DL = K_o every UL-delivered agent gets
   its DL, since a hidden-state UL loses ~half its packets, and no allocator could differ).
 - ``timing``: the cloud's compute per step (the wall time of ``plan``, context build included),
-  at N = 256, r_ch = 1, on random-32-32-20 and random-64-64-20, 3 seeds of ``--timing-steps``
-  (default 32) steps: ``hybrid`` and ``odrm-astar``
+  at N = 256, r_ch = 1, on random-32-32-20 and random-64-64-20: ``hybrid`` over every seed's full
+  episode (the grid's episodes when the grid runs them), ``odrm-astar`` over 3 seeds of
+  ``--timing-steps`` (default 32) steps
   with its budget ``--timing-tau-ms`` (default 1000 ms: the 20 ms default caps ODrM*'s time by
   construction and would hide how it grows with the map).
 
@@ -137,14 +138,15 @@ def jobs_for(parts, maps, agents, rch, seeds, steps, maps_dir, dl_share, timing_
                             out.append(dict(cell, part="allocator", controller=c, rch=r, c_dl=c_dl))
     if "timing" in parts:
         for m in ("random-32-32-20", "random-64-64-20"):
+            for s in seeds:  # hybrid: every seed, full episodes (the grid's, when it runs them too)
+                out.append(dict(base, map=m, agents=256, seed=s, rch=1.0, part="timing", controller="hybrid"))
             for s in seeds[:3]:
-                cell = dict(base, map=m, agents=256, seed=s, rch=1.0, part="timing", steps=timing_steps)
-                out.append(dict(cell, controller="hybrid"))
-                out.append(dict(cell, controller="odrm-astar", tau_ms=float(timing_tau_ms)))
+                out.append(dict(base, map=m, agents=256, seed=s, rch=1.0, part="timing", steps=timing_steps,
+                                controller="odrm-astar", tau_ms=float(timing_tau_ms)))
     seen, uniq = set(), []
     for j in out:  # the ablation's hybrid cells are the grid's
-        k = json.dumps({x: j.get(x) for x in ("controller", "map", "agents", "rch", "seed", "c_dl", "tau_ms")},
-                       sort_keys=True)
+        k = json.dumps({x: j.get(x) for x in ("controller", "map", "agents", "rch", "seed", "c_dl", "tau_ms",
+                                              "steps")}, sort_keys=True)
         if k not in seen:
             seen.add(k)
             uniq.append(j)
@@ -261,7 +263,10 @@ def report(jobs: list[dict], results: dict, ckpt: dict, seeds) -> dict:
     out["allocator"].sort(key=lambda r: (r["map"], r["agents"], r["rch"]))
     for c in ("hybrid", "odrm-astar"):
         for m in ("random-32-32-20", "random-64-64-20"):
-            d = [v for k, vv in by.items() if k[0] == "timing" and k[1] == c and k[2] == m for v in vv.values()]
+            tau = None if c == "hybrid" else max((j.get("tau_ms") or 0.0 for j in jobs if j["part"] == "timing"),
+                                                   default=None)
+            d = [v for k, vv in by.items() if k[1:] == (c, m, 256, 1.0, None, tau) for v in vv.values()
+                 if "cloud_ms_p50" in v]
             if d:
                 out["timing"][f"{c}/{m}"] = {"cloud_ms_p50": float(np.median([x["cloud_ms_p50"] for x in d])),
                                              "cloud_ms_mean": float(np.mean([x["cloud_ms_mean"] for x in d])),
@@ -329,7 +334,8 @@ def print_tables(out: dict) -> None:
             print(f"| {r['map']} | {r['agents']} | {r['rch']:g} | {r['c_dl']} | {_fmt(r['score'])} | "
                   f"{_fmt(r['snr'])} | {_fmt_p(r['vs_snr'])} |")
     if out["timing"]:
-        print("\nCloud compute per step (plan wall time incl. context), N = 256, r_ch = 1")
+        print("\nCloud compute per step (plan wall time incl. context), N = 256, r_ch = 1; p50 and mean: medians "
+              "over episodes of each episode's own, p99: median of the episodes' p99")
         print("| controller / map | p50 ms | mean ms | p99 ms | episodes |")
         print("|---|---|---|---|---|")
         for k, r in out["timing"].items():

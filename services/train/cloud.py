@@ -282,7 +282,7 @@ def update(net: cloud_net.CloudNet, opt, cfg: CloudConfig, seg: Segment, v_next:
             opt.step()
             stats.append((pg.item(), v_loss.item(), ent.item(), kl.item(), risk.item(), relief.item(), bc.item()))
     st = np.mean(stats, axis=0)
-    return {"samples": n, "dl_share": round(float(s["g"].mean()), 3), "pg": st[0], "value_loss": st[1],
+    return {"batch": n, "dl_share": round(float(s["g"].mean()), 3), "pg": st[0], "value_loss": st[1],
             "entropy": st[2], "kl": st[3], "risk_bce": st[4], "relief_mse": st[5], "bc": st[6], "bc_weight": bc_w}
 
 
@@ -349,7 +349,7 @@ def train(cfg: CloudConfig, progress: bool = True) -> dict:
         net.train()
         bc_w = cfg.bc_coef * max(0.0, 1.0 - it / max(1.0, cfg.bc_anneal_frac * cfg.iterations))
         stats = update(net, opt, cfg, seg, v_next, rng, bc_w)
-        samples += int(stats.get("samples", 0))
+        samples += int(stats.get("batch", 0))
         row = {"iteration": it, "samples": samples, "cell": cell, "completed": completed,
                "reward": float(np.mean(seg.rewards) / cfg.reward_scale), **stats,
                "wall_s": round(time.perf_counter() - t_start, 1)}
