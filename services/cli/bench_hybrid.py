@@ -75,18 +75,9 @@ def episode(job: dict) -> dict:
                     controller=job["controller"], rch=job["rch"], maps_dir=job["maps_dir"], radio=radio,
                     tau_ms=job.get("tau_ms", 20.0))
     run = BatchRun(cfg)
-    times = []
-    if run.link is not None:
-        cloud = run.link.cloud
-        plan = cloud.plan
+    from services.cli.bench_planners import time_plan_calls
 
-        def timed(view):
-            t0 = time.perf_counter()
-            out = plan(view)
-            times.append(time.perf_counter() - t0)
-            return out
-
-        cloud.plan = timed
+    times = time_plan_calls(run.link.cloud) if run.link is not None else []
     t0 = time.perf_counter()
     s = run.run()
     res = {"tnct": int(s["tnct"]), "wall_s": round(time.perf_counter() - t0, 3)}
@@ -201,12 +192,9 @@ def _stats(vals) -> dict:
 
 
 def _paired(a, b) -> dict:
-    from services.cli.bench_planners import mean_ci95
+    from services.cli.bench_planners import paired_diff
 
-    d = np.asarray(a, float) - np.asarray(b, float)
-    m, h = mean_ci95(d)
-    return {"mean": m, "ci95": h, "won": int((d > 0).sum()), "tied": int((d == 0).sum()),
-            "lost": int((d < 0).sum()), "seeds": len(d)}
+    return paired_diff(a, b)
 
 
 def _holds(p: dict, strict: bool = False) -> bool:

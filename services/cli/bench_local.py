@@ -37,11 +37,9 @@ def _tnct(map_name: str, agents: int, seed: int, controller: str, maps_dir, step
 
 
 def _paired(a, b) -> dict:
-    from services.cli.bench_planners import mean_ci95
+    from services.cli.bench_planners import paired_diff
 
-    d = np.asarray(a, float) - np.asarray(b, float)
-    m, h = mean_ci95(d)
-    return {"mean": m, "ci95": h, "won": int((d > 0).sum()), "tied": int((d == 0).sum()), "seeds": len(d)}
+    return paired_diff(a, b)
 
 
 def tnct_table(maps, agents, seeds, controllers, variants: dict, maps_dir, steps, verbose=False) -> list[dict]:

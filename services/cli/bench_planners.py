@@ -57,17 +57,7 @@ def episode(map_spec: str, agents: int, seed: int, controller: str, rch: float =
                     maps_dir=_maps_dir(maps_dir))
     run = BatchRun(cfg, cloud=cloud, own_cloud_tables=own_cloud_tables)
     cloud = getattr(run.link, "cloud", None)
-    plan_s = []
-    if cloud is not None:  # time every plan call
-        orig = cloud.plan
-
-        def timed(view):
-            t0 = time.perf_counter()
-            r = orig(view)
-            plan_s.append(time.perf_counter() - t0)
-            return r
-
-        cloud.plan = timed
+    plan_s = time_plan_calls(cloud) if cloud is not None else []  # every plan call's wall time
 
     def check(rec):
         if not rec.link.connected.all():
@@ -91,6 +81,29 @@ def mean_ci95(x) -> tuple[float, float]:
 
     h = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
     return float(x.mean()), float(h)
+
+
+def paired_diff(a, b) -> dict:
+    """Per-seed difference a - b: mean with its 95 % t-interval and the seeds won, tied, lost."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    m, h = mean_ci95(d)
+    return {"mean": m, "ci95": h, "won": int((d > 0).sum()), "tied": int((d == 0).sum()),
+            "lost": int((d < 0).sum()), "seeds": len(d)}
+
+
+def time_plan_calls(cloud) -> list[float]:
+    """Wrap ``cloud.plan`` so every call's wall time (s) is appended to the returned list."""
+    times: list[float] = []
+    orig = cloud.plan
+
+    def timed(view):
+        t0 = time.perf_counter()
+        r = orig(view)
+        times.append(time.perf_counter() - t0)
+        return r
+
+    cloud.plan = timed
+    return times
 
 
 # ---------------------------------------------------------------------- bench pibt

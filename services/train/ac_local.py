@@ -46,7 +46,20 @@ from services.train.common import Cell, Expert, Log, evaluate, parse_cells, seed
 
 
 @dataclass
-class ACConfig:
+class RewardConfig:
+    """The paper's reward table (module doc), shared by the local and the cloud stage."""
+
+    r_goal: float = 100.0
+    c_step: float = 0.1
+    c_fail: float = 10.0
+    c_wait: float = 1.0
+    alpha_d: float = 1.0
+    c_comm: float = 0.0
+    reward_scale: float = 0.01
+
+
+@dataclass
+class ACConfig(RewardConfig):
     seed: int = 0
     init: str | None = "runs/train/local-bc/local-gru.npz"  # None: from scratch (local-gru-noil)
     expert: str = "pibt"  # labels for the auxiliary BC term
@@ -71,13 +84,6 @@ class ACConfig:
     bc_coef: float = 0.5  # auxiliary BC weight at the start, annealed linearly to 0 ...
     bc_anneal_frac: float = 0.5  # ... over this fraction of the iterations
     grad_clip: float = 1.0
-    r_goal: float = 100.0
-    c_step: float = 0.1
-    c_fail: float = 10.0
-    c_wait: float = 1.0
-    alpha_d: float = 1.0
-    c_comm: float = 0.0
-    reward_scale: float = 0.01
     eval_every: int = 50
     eval_cells: tuple[str, ...] = ("maze-32-32-4/128",)
     eval_seeds: tuple[int, ...] = (100, 101)
@@ -91,7 +97,7 @@ def displacement(pos0: np.ndarray, pos1: np.ndarray, width: int) -> tuple[np.nda
     return pos1 // width - pos0 // width, pos1 % width - pos0 % width
 
 
-def step_rewards(cfg: ACConfig, obs, info, pos0: np.ndarray, pos1: np.ndarray, width: int) -> np.ndarray:
+def step_rewards(cfg: RewardConfig, obs, info, pos0: np.ndarray, pos1: np.ndarray, width: int) -> np.ndarray:
     r = np.full(len(pos0), -cfg.c_step, np.float32)
     r += cfg.r_goal * info.completed
     r -= cfg.c_fail * ((info.events & (EV_WALL | EV_VERTEX | EV_EDGE)) != 0)

@@ -59,12 +59,12 @@ from services.learn import cloud_net
 from services.mapf import rng as streams
 from services.runner.batch import BatchRun
 from services.runner.config import RunConfig
-from services.train.ac_local import gae, step_rewards
+from services.train.ac_local import RewardConfig, gae, step_rewards
 from services.train.common import Expert, Log, seed_everything
 
 
 @dataclass
-class CloudConfig:
+class CloudConfig(RewardConfig):  # the reward table's fields first (r_goal ... reward_scale)
     seed: int = 0
     eem: bool = True  # False: the hybrid-noeem ablation (no belief, no risk/relief heads)
     init: str | None = None  # a cloud checkpoint to start from (None: Δl = 0, the local policy)
@@ -96,13 +96,6 @@ class CloudConfig:
     eem_rollouts: int = 16
     eem_horizon: int = 6
     eem_xi: float = 0.9
-    r_goal: float = 100.0
-    c_step: float = 0.1
-    c_fail: float = 10.0
-    c_wait: float = 1.0
-    alpha_d: float = 1.0
-    c_comm: float = 0.0
-    reward_scale: float = 0.01
     eval_every: int = 40
     eval_cells: tuple[str, ...] = ("maze-32-32-4/128", "den312d/128")
     eval_rch: float = 0.5
