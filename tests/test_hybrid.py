@@ -165,3 +165,43 @@ def torch_equal(x, y) -> bool:
     import torch
 
     return bool(torch.equal(x, y))
+
+
+@pytest.mark.parametrize("argv, field", [
+    (["--rch", "2"], "--rch"),
+    (["--parts", "nope"], "--parts"),
+    (["--seeds", "1"], "--seeds"),
+    (["--dl-share", "0"], "--dl-share"),
+    (["--agents", "x"], "--agents"),
+])
+def test_bench_hybrid_bad_input_is_a_one_line_error(argv, field, tmp_path):
+    p = subprocess.run([sys.executable, "-m", "services.cli", "bench", "hybrid", "--maps", MAP,
+                        "--cache", str(tmp_path / "c.jsonl"), *argv], capture_output=True, text=True, timeout=120)
+    lines = [ln for ln in p.stderr.strip().splitlines() if ln]
+    assert p.returncode == 2 and len(lines) == 1 and field in lines[0] and "Traceback" not in p.stderr
+
+
+def test_bench_hybrid_names_a_missing_checkpoint(tmp_path):
+    import os
+
+    env = {**os.environ, "CDC_HYBRID_WEIGHTS": str(tmp_path / "gone.npz")}
+    p = subprocess.run([sys.executable, "-m", "services.cli", "bench", "hybrid", "--maps", MAP, "--parts", "grid",
+                        "--cache", str(tmp_path / "c.jsonl")], capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 2 and "gone.npz" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_bench_hybrid_runs_caches_and_reports_paired_verdicts(tmp_path):
+    """A tiny real bench: every episode runs once, a rerun reads them all from the cache."""
+    argv = [sys.executable, "-m", "services.cli", "bench", "hybrid", "--maps", MAP, "--agents", "12", "--seeds", "2",
+            "--steps", "12", "--rch", "0,1", "--parts", "grid,ablation", "--workers", "1", "--json",
+            "--cache", str(tmp_path / "c.jsonl"), "--verbose"]
+    first = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    import json
+
+    out = json.loads(first.stdout)
+    rows = {(r["map"], r["rch"]): r for r in out["grid"]}
+    assert rows[(MAP, 0.0)]["vs_local"]["mean"] == 0.0  # r_ch = 0: no DL, hybrid is local-gru exactly
+    assert "vs_odrm-astar" in rows[(MAP, 1.0)] and out["ablation"] and out["verdicts"]
+    again = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert "0 to run" in again.stderr and json.loads(again.stdout)["grid"] == out["grid"]
