@@ -234,8 +234,8 @@ def _warm(grid: Grid, cfg, hidden_dim: int, n: int) -> None:
 
 
 def _scores(raw, n: int) -> np.ndarray | None:
-    """The cloud's DL scores from the wire: (N,) finite numbers, else None (rank by SNR; the
-    message was malformed, which the cloud never sends)."""
+    """The cloud's DL scores from the wire: (N,) numbers (NaN ranks last, as in the grant rule),
+    else None: rank by SNR (the message was malformed, which the cloud never sends)."""
     if raw is None:
         return None
     try:

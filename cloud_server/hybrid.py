@@ -80,6 +80,8 @@ class Hybrid:
     def __init__(self, tau_ms: float | None = None, weights: str | Path | None = None, threads: int = 1,
                  allow_untrained: bool = False, net: "cloud_net.CloudNet | None" = None,
                  gate_tau: float = 0.1, omega=DEFAULT_OMEGA):
+        """``tau_ms`` comes with every cloud controller from the registry; the hybrid has no search
+        budget (one forward pass per step) and ignores it. ``net``: a network to use as it is (training)."""
         self.threads = int(threads)
         self.gate_tau, self.omega = float(gate_tau), tuple(omega)
         self.net = net

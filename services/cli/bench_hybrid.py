@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from services.cli.bench_planners import paired_diff
+
 BENCH_MAPS = ("random-32-32-20", "random-64-64-20", "maze-32-32-4", "den312d")
 GATE_RCH = (0.25, 0.5, 0.75, 1.0)
 
@@ -62,11 +64,11 @@ def checkpoints(needed=("hybrid", "hybrid-noeem")) -> dict:
 
 def episode(job: dict) -> dict:
     """One batch episode; the cloud's plan calls are timed."""
-    import torch
-    from threadpoolctl import threadpool_limits
+    import torch  # noqa: F401  (loaded first, so one_thread limits its pool too)
 
-    torch.set_num_threads(1)
-    threadpool_limits(1)  # BLAS one thread: spinning pools on shared cores cost several times the work
+    from services.runner.threads import one_thread
+
+    one_thread()
     from services.runner.batch import BatchRun
     from services.runner.config import RunConfig
 
@@ -191,12 +193,6 @@ def _stats(vals) -> dict:
     return {"mean": m, "ci95": h, "per_seed": [int(v) for v in vals]}
 
 
-def _paired(a, b) -> dict:
-    from services.cli.bench_planners import paired_diff
-
-    return paired_diff(a, b)
-
-
 def _holds(p: dict, strict: bool = False) -> bool:
     """A paired claim "a ≥ b" holds when the mean difference is ≥ 0, or its interval reaches 0
     (not distinguishable from equal); "a > b" (``strict``) needs the whole interval above 0."""
@@ -229,25 +225,25 @@ def report(jobs: list[dict], results: dict, ckpt: dict, seeds) -> dict:
             row = {"map": m, "agents": n, "rch": r, "hybrid": _stats(h)}
             if local:
                 row["local-gru"] = _stats(local)
-                row["vs_local"] = _paired(h, local)
+                row["vs_local"] = paired_diff(h, local)
             for c in ("odrm-astar", "pibt"):
                 v = tn("grid", c, m, n, r)
                 if v:
                     row[c] = _stats(v)
-                    row[f"vs_{c}"] = _paired(h, v)
+                    row[f"vs_{c}"] = paired_diff(h, v)
             out["grid"].append(row)
         ne = tn("grid", "hybrid-noeem", m, n, 0.5)
         h5 = tn("grid", "hybrid", m, n, 0.5)
         if ne and h5:
             out["ablation"].append({"map": m, "agents": n, "rch": 0.5, "hybrid": _stats(h5),
-                                    "hybrid-noeem": _stats(ne), "vs_noeem": _paired(h5, ne)})
+                                    "hybrid-noeem": _stats(ne), "vs_noeem": paired_diff(h5, ne)})
         for j in {(x["rch"], x.get("c_dl")) for x in jobs if x["part"] == "allocator" and x["map"] == m
                   and x["agents"] == n}:
             a = tn("allocator", "hybrid", m, n, j[0], j[1])
             b = tn("allocator", "hybrid-snr", m, n, j[0], j[1])
             if a and b:
                 out["allocator"].append({"map": m, "agents": n, "rch": j[0], "c_dl": j[1], "score": _stats(a),
-                                         "snr": _stats(b), "vs_snr": _paired(a, b)})
+                                         "snr": _stats(b), "vs_snr": paired_diff(a, b)})
     out["allocator"].sort(key=lambda r: (r["map"], r["agents"], r["rch"]))
     for c in ("hybrid", "odrm-astar"):
         for m in ("random-32-32-20", "random-64-64-20"):

@@ -18,6 +18,8 @@ import time
 
 import numpy as np
 
+from services.cli.bench_planners import paired_diff
+
 BENCH_MAPS = ("random-32-32-20", "random-64-64-20", "maze-32-32-4", "den312d")
 CONTROLLERS = ("local-gru", "local-astar", "astar-plain", "local-gru-noil")
 
@@ -36,12 +38,6 @@ def _tnct(map_name: str, agents: int, seed: int, controller: str, maps_dir, step
             os.environ.pop("CDC_LOCAL_GRU_WEIGHTS", None)
 
 
-def _paired(a, b) -> dict:
-    from services.cli.bench_planners import paired_diff
-
-    return paired_diff(a, b)
-
-
 def tnct_table(maps, agents, seeds, controllers, variants: dict, maps_dir, steps, verbose=False) -> list[dict]:
     from services.cli.bench_planners import mean_ci95
 
@@ -57,11 +53,11 @@ def tnct_table(maps, agents, seeds, controllers, variants: dict, maps_dir, steps
             t = row["tnct"]
             if "local-gru" in t and "local-astar" in t:
                 row["ratio_vs_local_astar"] = t["local-gru"]["mean"] / max(t["local-astar"]["mean"], 1e-9)
-                row["paired_vs_local_astar"] = _paired(t["local-gru"]["per_seed"], t["local-astar"]["per_seed"])
+                row["paired_vs_local_astar"] = paired_diff(t["local-gru"]["per_seed"], t["local-astar"]["per_seed"])
             if "local-gru" in t and "astar-plain" in t:
                 row["ratio_vs_astar_plain"] = t["local-gru"]["mean"] / max(t["astar-plain"]["mean"], 1e-9)
             if "local-gru" in t and "local-gru-noil" in t:
-                row["paired_vs_noil"] = _paired(t["local-gru"]["per_seed"], t["local-gru-noil"]["per_seed"])
+                row["paired_vs_noil"] = paired_diff(t["local-gru"]["per_seed"], t["local-gru-noil"]["per_seed"])
             rows.append(row)
             if verbose:
                 print(json.dumps({"map": m, "agents": n, **{k: round(v["mean"], 1) for k, v in t.items()}}),

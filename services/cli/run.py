@@ -65,11 +65,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     if cfg.mode == "batch":
-        from threadpoolctl import threadpool_limits
-
         from services.runner.batch import BatchRun
+        from services.runner.threads import one_thread
 
-        threadpool_limits(1)  # one process, one core's work per step: a BLAS pool only spins (bench hybrid)
+        one_thread()  # one process, one core's work per step: a BLAS pool only spins
         run = BatchRun(cfg)
         bar = None
         if not args.json and sys.stderr.isatty():

@@ -30,6 +30,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from services.runner.threads import one_thread_env
+
 from .settings import Settings
 from .store import Store
 from .worker import ENV_DB_URL, ENV_MARKER
@@ -268,6 +270,7 @@ class Launcher:
         env[ENV_DB_URL] = s.db_url
         env[ENV_MARKER] = f"{self.key}:{eid}"
         env.setdefault("PYTHONUNBUFFERED", "1")
+        one_thread_env(env)  # a batch episode is one core's work (services/runner/threads.py)
         with open(log_path, "ab") as logf:
             proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT, env=env,
                                     start_new_session=True, close_fds=True)

@@ -31,6 +31,7 @@ from services.bus.timing import StepTiming
 from services.runner.config import RunConfig
 from services.runner.controllers import CONTROLLERS
 from services.runner.summary import percentiles_ms
+from services.runner.threads import one_thread_env
 
 READY_TIMEOUT_S = 60.0
 EDGE_NICE = 5
@@ -116,10 +117,7 @@ class Launch:
         log = open(self.run_dir / f"{name.replace('/', '-')}.log", "ab")
         env = dict(env if env is not None else os.environ if self._env is None else self._env)
         env.setdefault("PYTHONUNBUFFERED", "1")
-        # One BLAS/OpenMP thread per process: dozens of processes share the host's cores, and a
-        # spinning 2-thread pool under contention made the edge's NumPy GRU several times slower.
-        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-            env.setdefault(var, "1")
+        one_thread_env(env)  # dozens of processes share the host's cores (services/runner/threads.py)
         if not env.get("ZENOH_RUNTIME", "x").strip():
             env.pop("ZENOH_RUNTIME")
         self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
