@@ -173,6 +173,8 @@ def torch_equal(x, y) -> bool:
     (["--seeds", "1"], "--seeds"),
     (["--dl-share", "0"], "--dl-share"),
     (["--agents", "x"], "--agents"),
+    (["--ablation-dl-share", "1.5"], "--ablation-dl-share"),
+    (["--channel", "lossy"], "--channel"),
 ])
 def test_bench_hybrid_bad_input_is_a_one_line_error(argv, field, tmp_path):
     p = subprocess.run([sys.executable, "-m", "services.cli", "bench", "hybrid", "--maps", MAP,
@@ -205,6 +207,34 @@ def test_bench_hybrid_runs_caches_and_reports_paired_verdicts(tmp_path):
     assert "vs_odrm-astar" in rows[(MAP, 1.0)] and out["ablation"] and out["verdicts"]
     again = subprocess.run(argv, capture_output=True, text=True, timeout=300)
     assert "0 to run" in again.stderr and json.loads(again.stdout)["grid"] == out["grid"]
+
+
+def test_bench_hybrid_on_the_ideal_channel_with_a_binding_ablation_budget(tmp_path):
+    """``--channel ideal`` loses no packet and keys its own cache rows; ``--ablation-dl-share`` runs
+    the ablation's two controllers under C_DL = round(share K_o), apart from the grid's hybrid."""
+    import json
+
+    from services.cli.bench_hybrid import _key, jobs_for
+
+    jobs = jobs_for(("grid", "ablation"), (MAP,), (12,), (0.5,), (0, 1), 12, None, 0.25, 1000.0,
+                    channel="ideal", ablation_dl_share=0.25)
+    abl = [j for j in jobs if j.get("c_dl")]
+    assert {j["controller"] for j in abl} == {"hybrid", "hybrid-noeem"} and {j["c_dl"] for j in abl} == {2}
+    assert all(j["channel"] == "ideal" for j in jobs)
+    ck = {"hybrid": "cloud_server/weights/hybrid.npz"}
+    fbl = dict(jobs[1], channel="fbl")
+    assert "channel" in json.loads(_key(jobs[1], ck)) and "channel" not in json.loads(_key(fbl, ck))
+    argv = [sys.executable, "-m", "services.cli", "bench", "hybrid", "--maps", MAP, "--agents", "12", "--seeds", "2",
+            "--steps", "12", "--rch", "0.5", "--parts", "grid,ablation", "--workers", "1", "--json",
+            "--only", "hybrid,hybrid-noeem", "--channel", "ideal", "--ablation-dl-share", "0.25",
+            "--cache", str(tmp_path / "c.jsonl")]
+    p = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["channel"] == "ideal" and out["ablation"][0]["c_dl"] == 2
+    rows = [json.loads(ln)["result"] for ln in (tmp_path / "c.jsonl").read_text().splitlines()]
+    assert len(rows) == 6 and all(r.get("ul_fbl_loss", 0.0) == 0.0 and r.get("dl_fbl_loss", 0.0) == 0.0 for r in rows)
+    assert any(r.get("ul_delivered", 0) > 0 for r in rows)
 
 
 def test_a_resumed_cloud_training_logs_each_iteration_once_and_ends_where_a_straight_run_does(tmp_path):

@@ -7,7 +7,9 @@ beside the marginal means with 95 % t-intervals. Parts (each a list of cells):
 - ``grid``: ``hybrid``, ``odrm-astar``, ``pibt`` at every r_ch in ``--rch`` (r_ch = 0 only for
   ``hybrid``: there it is ``local-gru`` with a silent link), and ``local-gru`` (no link, once per
   map and N) on every map and N.
-- ``ablation``: ``hybrid-noeem`` at r_ch = 0.5 on every map and N.
+- ``ablation``: ``hybrid-noeem`` at r_ch = 0.5 on every map and N (``--ablation-dl-share``: both
+  controllers under a binding DL budget ``C_DL = max(1, round(share · K_o))`` instead of the
+  default ``C_DL = K_o``; then the ablation's ``hybrid`` episodes are its own, not the grid's).
 - ``allocator``: ``hybrid`` (the event-aware score) vs ``hybrid-snr`` (SNR rank) at r_ch ∈
   {0.25, 0.5}, N in ``--allocator-agents`` (default 64, 128), with a DL budget that binds: ``C_DL = max(1, round(dl_share · K_o))`` RBs
   (``--dl-share``, default 0.25; with the default budget C_DL = K_o every UL-delivered agent gets
@@ -18,6 +20,10 @@ beside the marginal means with 95 % t-intervals. Parts (each a list of cells):
   ``--timing-steps`` (default 32) steps
   with its budget ``--timing-tau-ms`` (default 1000 ms: the 20 ms default caps ODrM*'s time by
   construction and would hide how it grows with the map).
+
+``--channel ideal`` runs every episode on the lossless channel (no FBL loss on UL or DL, the same
+grants): with ``--only hybrid`` it bounds what any smaller UL could give the hybrid (a smaller UL
+can at best lose nothing). The report's header names the channel.
 
 Finished cells are cached in ``--cache`` (JSON lines keyed by controller, cell, seed and the
 cloud checkpoint's SHA-256), so a rerun (or an interrupted run) skips them. ``--workers`` runs
@@ -75,7 +81,7 @@ def episode(job: dict) -> dict:
     radio = {"c_dl": job["c_dl"]} if job.get("c_dl") else {}
     cfg = RunConfig(map=job["map"], agents=job["agents"], steps=job["steps"], seed=job["seed"],
                     controller=job["controller"], rch=job["rch"], maps_dir=job["maps_dir"], radio=radio,
-                    tau_ms=job.get("tau_ms", 20.0))
+                    tau_ms=job.get("tau_ms", 20.0), channel=job.get("channel", "fbl"))
     run = BatchRun(cfg)
     from services.cli.bench_planners import time_plan_calls
 
@@ -100,14 +106,18 @@ def episode(job: dict) -> dict:
 def _key(job: dict, ckpt: dict) -> str:
     k = {x: job.get(x) for x in ("controller", "map", "agents", "rch", "seed", "steps", "c_dl", "tau_ms")}
     k["weights"] = _sha(ckpt[job["controller"]]) if job["controller"] in ckpt else None
+    if job.get("channel", "fbl") != "fbl":  # FBL keys stay as they were, so existing caches still hit
+        k["channel"] = job["channel"]
     return json.dumps(k, sort_keys=True)
 
 
 def jobs_for(parts, maps, agents, rch, seeds, steps, maps_dir, dl_share, timing_tau_ms, timing_steps=32,
-             allocator_agents=(64, 128)) -> list[dict]:
+             allocator_agents=(64, 128), channel="fbl", ablation_dl_share=None) -> list[dict]:
     from services.radio.config import RadioConfig
 
     base = dict(steps=steps, maps_dir=maps_dir)
+    if channel != "fbl":
+        base["channel"] = channel
     out = []
     for m in maps:
         for n in agents:
@@ -121,8 +131,11 @@ def jobs_for(parts, maps, agents, rch, seeds, steps, maps_dir, dl_share, timing_
                             out.append(dict(cell, part="grid", controller="odrm-astar", rch=r))
                             out.append(dict(cell, part="grid", controller="pibt", rch=r))
                 if "ablation" in parts:
-                    out.append(dict(cell, part="grid", controller="hybrid-noeem", rch=0.5))
-                    out.append(dict(cell, part="grid", controller="hybrid", rch=0.5))
+                    abl = {}
+                    if ablation_dl_share is not None:
+                        abl["c_dl"] = max(1, int(round(ablation_dl_share * RadioConfig().budgets(n, 0.5)[0])))
+                    out.append(dict(cell, part="grid", controller="hybrid-noeem", rch=0.5, **abl))
+                    out.append(dict(cell, part="grid", controller="hybrid", rch=0.5, **abl))
                 if "allocator" in parts and n in allocator_agents:
                     for r in (0.25, 0.5):
                         k_o = RadioConfig().budgets(n, r)[0]
@@ -213,7 +226,8 @@ def report(jobs: list[dict], results: dict, ckpt: dict, seeds) -> dict:
         d = by.get((part, c, m, n, r, c_dl, tau))
         return None if d is None else [d[s]["tnct"] for s in seeds if s in d]
 
-    out = {"steps": jobs[0]["steps"] if jobs else None, "seeds": list(seeds), "weights": {k: {"path": v, "sha256_16": _sha(v)} for k, v in ckpt.items()},
+    out = {"steps": jobs[0]["steps"] if jobs else None, "channel": jobs[0].get("channel", "fbl") if jobs else "fbl",
+           "seeds": list(seeds), "weights": {k: {"path": v, "sha256_16": _sha(v)} for k, v in ckpt.items()},
            "grid": [], "ablation": [], "allocator": [], "timing": {}, "verdicts": {}}
     rchs = sorted({j["rch"] for j in jobs if j["part"] == "grid" and j["controller"] == "hybrid"})
     for m, n in cells:
@@ -232,10 +246,12 @@ def report(jobs: list[dict], results: dict, ckpt: dict, seeds) -> dict:
                     row[c] = _stats(v)
                     row[f"vs_{c}"] = paired_diff(h, v)
             out["grid"].append(row)
-        ne = tn("grid", "hybrid-noeem", m, n, 0.5)
-        h5 = tn("grid", "hybrid", m, n, 0.5)
+        abl_c_dl = next((j.get("c_dl") for j in jobs if j["controller"] == "hybrid-noeem" and j["map"] == m
+                         and j["agents"] == n), None)
+        ne = tn("grid", "hybrid-noeem", m, n, 0.5, abl_c_dl)
+        h5 = tn("grid", "hybrid", m, n, 0.5, abl_c_dl)
         if ne and h5:
-            out["ablation"].append({"map": m, "agents": n, "rch": 0.5, "hybrid": _stats(h5),
+            out["ablation"].append({"map": m, "agents": n, "rch": 0.5, "c_dl": abl_c_dl, "hybrid": _stats(h5),
                                     "hybrid-noeem": _stats(ne), "vs_noeem": paired_diff(h5, ne)})
         for j in {(x["rch"], x.get("c_dl")) for x in jobs if x["part"] == "allocator" and x["map"] == m
                   and x["agents"] == n}:
@@ -295,7 +311,8 @@ def _fmt_p(p: dict | None) -> str:
 
 
 def print_tables(out: dict) -> None:
-    print(f"TNCT, {out.get('steps', 128)} steps, FBL channel, stochastic kernel; mean ± 95 % t-interval; paired = hybrid − other "
+    chan = "FBL channel" if out.get("channel", "fbl") == "fbl" else f"{out['channel']} channel (no packet loss)"
+    print(f"TNCT, {out.get('steps', 128)} steps, {chan}, stochastic kernel; mean ± 95 % t-interval; paired = hybrid − other "
           "(mean ± 95 %, seeds hybrid won)")
     print("| map | N | r_ch | hybrid | local-gru | odrm-astar | pibt | hybrid − local-gru | hybrid − odrm-astar | hybrid − pibt |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -304,12 +321,12 @@ def print_tables(out: dict) -> None:
               f"{_fmt(r.get('odrm-astar'))} | {_fmt(r.get('pibt'))} | {_fmt_p(r.get('vs_local'))} | "
               f"{_fmt_p(r.get('vs_odrm-astar'))} | {_fmt_p(r.get('vs_pibt'))} |")
     if out["ablation"]:
-        print("\nAblation at r_ch = 0.5")
-        print("| map | N | hybrid | hybrid-noeem | hybrid − noeem |")
-        print("|---|---|---|---|---|")
+        print("\nAblation at r_ch = 0.5 (C_DL: K_o unless given)")
+        print("| map | N | C_DL | hybrid | hybrid-noeem | hybrid − noeem |")
+        print("|---|---|---|---|---|---|")
         for r in out["ablation"]:
-            print(f"| {r['map']} | {r['agents']} | {_fmt(r['hybrid'])} | {_fmt(r['hybrid-noeem'])} | "
-                  f"{_fmt_p(r['vs_noeem'])} |")
+            print(f"| {r['map']} | {r['agents']} | {r.get('c_dl') or 'K_o'} | {_fmt(r['hybrid'])} | "
+                  f"{_fmt(r['hybrid-noeem'])} | {_fmt_p(r['vs_noeem'])} |")
     if out["allocator"]:
         print("\nDL allocation (C_DL = dl_share · K_o RBs)")
         print("| map | N | r_ch | C_DL | score (hybrid) | SNR rank (hybrid-snr) | score − SNR |")
@@ -356,6 +373,10 @@ def cmd_bench_hybrid(args: argparse.Namespace) -> int:
         raise UsageError(f"--seeds: need at least 2 seeds for an interval, got {args.seeds}")
     if not 0 < args.dl_share <= 1:
         raise UsageError(f"--dl-share: in (0, 1], got {args.dl_share}")
+    if args.channel not in ("fbl", "ideal"):
+        raise UsageError(f"--channel: fbl or ideal, got {args.channel!r}")
+    if args.ablation_dl_share is not None and not 0 < args.ablation_dl_share <= 1:
+        raise UsageError(f"--ablation-dl-share: in (0, 1], got {args.ablation_dl_share}")
     parts = tuple(s for s in args.parts.split(",") if s)
     bad = set(parts) - {"grid", "ablation", "allocator", "timing"}
     if bad or not parts:
@@ -374,7 +395,7 @@ def cmd_bench_hybrid(args: argparse.Namespace) -> int:
     if args.timing_steps < 2:
         raise UsageError(f"--timing-steps: >= 2, got {args.timing_steps}")
     jobs = jobs_for(parts, maps, agents, rch, seeds, args.steps, args.maps_dir, args.dl_share, args.timing_tau_ms,
-                    args.timing_steps, alloc_n)
+                    args.timing_steps, alloc_n, args.channel, args.ablation_dl_share)
     if args.only:
         keep = set(s for s in args.only.split(",") if s)
         jobs = [j for j in jobs if j["controller"] in keep]
@@ -404,6 +425,10 @@ def add_bench_hybrid(bsub) -> None:
     p.add_argument("--steps", type=int, default=128)
     p.add_argument("--parts", default="grid,ablation,allocator,timing")
     p.add_argument("--dl-share", type=float, default=0.25, help="allocator part: C_DL = round(share * K_o) RBs")
+    p.add_argument("--ablation-dl-share", type=float, default=None,
+                   help="ablation part: a binding DL budget C_DL = round(share * K_o) RBs (default: C_DL = K_o)")
+    p.add_argument("--channel", default="fbl",
+                   help="every episode's channel (ideal: no packet loss; an upper bound for a smaller UL)")
     p.add_argument("--timing-tau-ms", type=float, default=1000.0, help="timing part: odrm-astar's plan budget")
     p.add_argument("--timing-steps", type=int, default=32, help="timing part: steps per episode (3 seeds)")
     p.add_argument("--allocator-agents", default="64,128", help="allocator part: the N it runs at")
