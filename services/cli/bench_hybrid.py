@@ -111,10 +111,15 @@ def _key(job: dict, ckpt: dict) -> str:
     return json.dumps(k, sort_keys=True)
 
 
-def jobs_for(parts, maps, agents, rch, seeds, steps, maps_dir, dl_share, timing_tau_ms, timing_steps=32,
-             allocator_agents=(64, 128), channel="fbl", ablation_dl_share=None) -> list[dict]:
+def binding_c_dl(share: float, agents: int, rch: float) -> int:
+    """A DL budget that binds: ``C_DL = max(1, round(share · K_o))`` RBs (the allocator and ablation parts)."""
     from services.radio.config import RadioConfig
 
+    return max(1, int(round(share * RadioConfig().budgets(agents, rch)[0])))
+
+
+def jobs_for(parts, maps, agents, rch, seeds, steps, maps_dir, dl_share, timing_tau_ms, timing_steps=32,
+             allocator_agents=(64, 128), channel="fbl", ablation_dl_share=None) -> list[dict]:
     base = dict(steps=steps, maps_dir=maps_dir)
     if channel != "fbl":
         base["channel"] = channel
@@ -133,13 +138,12 @@ def jobs_for(parts, maps, agents, rch, seeds, steps, maps_dir, dl_share, timing_
                 if "ablation" in parts:
                     abl = {}
                     if ablation_dl_share is not None:
-                        abl["c_dl"] = max(1, int(round(ablation_dl_share * RadioConfig().budgets(n, 0.5)[0])))
+                        abl["c_dl"] = binding_c_dl(ablation_dl_share, n, 0.5)
                     out.append(dict(cell, part="grid", controller="hybrid-noeem", rch=0.5, **abl))
                     out.append(dict(cell, part="grid", controller="hybrid", rch=0.5, **abl))
                 if "allocator" in parts and n in allocator_agents:
                     for r in (0.25, 0.5):
-                        k_o = RadioConfig().budgets(n, r)[0]
-                        c_dl = max(1, int(round(dl_share * k_o)))
+                        c_dl = binding_c_dl(dl_share, n, r)
                         for c in ("hybrid", "hybrid-snr"):
                             out.append(dict(cell, part="allocator", controller=c, rch=r, c_dl=c_dl))
     if "timing" in parts:
@@ -373,8 +377,10 @@ def cmd_bench_hybrid(args: argparse.Namespace) -> int:
         raise UsageError(f"--seeds: need at least 2 seeds for an interval, got {args.seeds}")
     if not 0 < args.dl_share <= 1:
         raise UsageError(f"--dl-share: in (0, 1], got {args.dl_share}")
-    if args.channel not in ("fbl", "ideal"):
-        raise UsageError(f"--channel: fbl or ideal, got {args.channel!r}")
+    from services.runner.config import CHANNELS
+
+    if args.channel not in CHANNELS:
+        raise UsageError(f"--channel: one of {', '.join(CHANNELS)}, got {args.channel!r}")
     if args.ablation_dl_share is not None and not 0 < args.ablation_dl_share <= 1:
         raise UsageError(f"--ablation-dl-share: in (0, 1], got {args.ablation_dl_share}")
     parts = tuple(s for s in args.parts.split(",") if s)
