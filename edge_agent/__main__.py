@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import importlib
 import json
 import signal
 import sys
@@ -22,7 +21,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--config", required=True, help="resolved run config (JSON): map, maps_dir, seed, agents")
     p.add_argument("--edge-index", type=int, required=True)
     p.add_argument("--agents", required=True, help="agent ids hosted, e.g. 0-15")
-    p.add_argument("--local", required=True, help="local controller class, module:Class")
+    p.add_argument("--local", required=True,
+                   help="edge controller: a name in edge_agent/controllers.py, or a plugin's module:Class")
     p.add_argument("--cloud-mode", choices=["none", "override", "residual"], default="none")
     p.add_argument("--tpkt", type=float, required=True)
     p.add_argument("--air-s", type=float, default=1e-3)
@@ -39,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     from services.bus.timing import StepTiming
     from services.mapf.maps import resolve_map
 
+    from .controllers import resolve
     from .process import run_edge
 
     try:
@@ -49,8 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         # Every edge's agents (the world's split), so d2d knows which edge hosts a FOV peer.
         parts = edge_partition(int(cfg["agents"]), int(cfg.get("edge_processes", 1)))
         grid = resolve_map(cfg["map"], cfg.get("maps_dir"))
-        mod, cls = args.local.split(":")
-        controller = getattr(importlib.import_module(mod), cls)()
+        controller = resolve(args.local)()
     except (ValueError, OSError, KeyError, ImportError, AttributeError) as e:
         print(f"edge: error: {e}", file=sys.stderr)
         return 2

@@ -2,11 +2,10 @@
 missing one is an error, not an entry quietly left out."""
 from __future__ import annotations
 
-import importlib
-
 import pytest
 
 import services.cli as cli
+from edge_agent.controllers import EDGE_CONTROLLERS, resolve
 from services.runner import controllers
 from services.runner.controllers import CONTROLLERS, ControllerSpec
 
@@ -14,20 +13,42 @@ from services.runner.controllers import CONTROLLERS, ControllerSpec
 @pytest.mark.parametrize("name", sorted(CONTROLLERS))
 def test_every_registered_controller_resolves(name):
     spec = CONTROLLERS[name]
-    for ref in (spec.edge, spec.cloud):
-        if ref is not None:
-            mod, cls = ref.split(":")
-            assert isinstance(getattr(importlib.import_module(mod), cls), type), ref
+    assert isinstance(spec.edge, type) and callable(spec.edge.act)
+    # the edge process gets the class by its name in edge_agent's own table, the same class
+    assert spec.edge_ref in EDGE_CONTROLLERS and resolve(spec.edge_ref) is spec.edge
+    if spec.cloud is None:
+        assert spec.cloud_mode == "none"
+    else:
+        cls = spec.cloud_class()
+        assert isinstance(cls, type) and callable(cls.plan), name
+        assert spec.cloud_mode == cls.mode in ("override", "residual")
 
 
 def test_registry_offers_every_entry():
     assert set(CONTROLLERS) == {s.name for s in controllers._ALL}
 
 
+def test_edge_table_names_each_class_by_its_own_name():
+    assert all(cls.name == name for name, cls in EDGE_CONTROLLERS.items())
+    assert {s.edge for s in controllers._ALL} == set(EDGE_CONTROLLERS.values())
+
+
 def test_a_missing_controller_module_fails_loudly():
-    spec = ControllerSpec("ghost", "edge_agent.no_such_module:Ghost")
+    def ghost():
+        from cloud_server.no_such_module import Ghost  # noqa: F401
+
+    spec = ControllerSpec("ghost", EDGE_CONTROLLERS["stay"], ghost)
     with pytest.raises(ModuleNotFoundError):
-        spec.make_edge()
+        spec.make_cloud()
+    with pytest.raises(ModuleNotFoundError):
+        resolve("edge_agent.no_such_module:Ghost")
+
+
+def test_an_unknown_edge_name_is_a_one_line_error():
+    with pytest.raises(ValueError, match="--local: unknown edge controller 'nope'"):
+        resolve("nope")
+    with pytest.raises(ValueError, match="has no 'Ghost'"):
+        resolve("edge_agent.stay:Ghost")
 
 
 def test_every_command_group_registers():

@@ -62,13 +62,12 @@ def timing_for(cfg: RunConfig) -> StepTiming:
 def edge_argv(cfg, config_path: str, endpoint: str, run_id: str, edge_index: int, agents: str,
               bus_config: str | None = None) -> list[str]:
     """Arguments for ``python -m edge_agent`` resolved from a run config (the top floor knows the
-    controller registry; the edge gets only the class to run and how the cloud answers)."""
-    spec = CONTROLLERS[cfg.controller]
-    cloud = spec.make_cloud(cfg) if spec.cloud else None
+    controller registry; the edge gets only the name of the class to run and how the cloud
+    answers, read from the cloud class: no cloud controller is built here)."""
     timing = timing_for(cfg)
-    local = CONTROLLERS[cfg.edge_controller].edge  # --local, else the controller's own
+    local = CONTROLLERS[cfg.edge_controller].edge_ref  # --local, else the controller's own
     argv = ["--endpoint", endpoint, "--run-id", run_id, "--config", config_path, "--edge-index", str(edge_index),
-            "--agents", agents, "--local", local, "--cloud-mode", cloud.mode if cloud else "none",
+            "--agents", agents, "--local", local, "--cloud-mode", CONTROLLERS[cfg.controller].cloud_mode,
             "--tpkt", str(timing.tpkt), "--air-s", str(timing.air_s)]
     if timing.lockstep:
         argv.append("--lockstep")
