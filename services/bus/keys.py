@@ -59,10 +59,6 @@ class Keys:
         return f"{self.root}/d2d/{edge}"
 
     @property
-    def d2d_all(self) -> str:
-        return f"{self.root}/d2d/*"
-
-    @property
     def metrics(self) -> str:
         return f"{self.root}/metrics"
 

@@ -6,8 +6,6 @@ never a path, and its size is bounded before anything is generated.
 """
 from __future__ import annotations
 
-import dataclasses
-import importlib
 import importlib.util
 import itertools
 import math
@@ -47,18 +45,6 @@ def service_mode_available() -> bool:
         return importlib.util.find_spec("services.runner.service") is not None
     except (ImportError, ValueError):
         return False
-
-
-def _radio_fields() -> set[str] | None:
-    for modname in ("services.radio", "services.radio.config", "services.radio.params"):
-        try:
-            mod = importlib.import_module(modname)
-        except ImportError:
-            continue
-        cls = getattr(mod, "RadioConfig", None)
-        if cls is not None and dataclasses.is_dataclass(cls):
-            return {f.name for f in dataclasses.fields(cls)}
-    return None
 
 
 class MapCache:
@@ -118,7 +104,6 @@ class ConfigValidator:
     def __init__(self, settings: Settings):
         self.settings = settings
         self.maps = MapCache(settings.maps_dir, settings.max_map_cells)
-        self._radio = _radio_fields()
 
     def model(self, body: Any, prefix: str = "") -> dict:
         """Pydantic validation of a plain dict (used for sweep cells)."""
@@ -172,15 +157,8 @@ class ConfigValidator:
         return out
 
     def _check_radio(self, radio: dict, grid: Grid) -> None:
-        try:
-            from services.radio.config import RadioConfig
-        except ImportError:
-            RadioConfig = None
-        if RadioConfig is None:
-            for k, v in radio.items():
-                if self._radio is not None and k not in self._radio:
-                    raise FieldError(f"radio.{k}", f"radio.{k}: unknown radio parameter")
-            return
+        from services.radio.config import RadioConfig
+
         try:
             rc = RadioConfig.from_dict(radio)
             rc.resolve_ap(grid.obstacles)

@@ -44,7 +44,7 @@ max_rbs_per_sender  4              most RBs the bitrate-aware assignment gives o
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
@@ -191,9 +191,6 @@ class RadioConfig:
         d2 = (rr - r0) ** 2 + (cc - c0) ** 2
         best = free[int(np.argmin(d2))]  # argmin returns the first (smallest flat index) on ties
         return int(best // w), int(best % w)
-
-    def with_(self, **kw) -> "RadioConfig":
-        return replace(self, **kw)
 
     def to_dict(self) -> dict:
         d = asdict(self)

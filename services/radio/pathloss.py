@@ -46,9 +46,6 @@ class PathLossModel:
             pl_n = np.maximum(pl_los, pl_n)
         return np.where(np.asarray(los, dtype=bool), pl_los, pl_n)
 
-    def sigma_db(self, los) -> np.ndarray:
-        return np.where(np.asarray(los, dtype=bool), self.sigma_los_db, self.sigma_nlos_db)
-
 
 PRESETS: dict[str, PathLossModel] = {
     "inh-office": PathLossModel("inh-office", (17.3, 32.4, 20.0), (38.3, 17.3, 24.9), 3.0, 8.03, 10.0, 6.0),

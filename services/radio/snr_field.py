@@ -86,10 +86,6 @@ class SnrField:
     def shape(self) -> tuple[int, int]:
         return self.grid.obstacles.shape
 
-    def mean_db(self, cells, direction: str = "ul") -> np.ndarray:
-        """Large-scale SNR (dB) at flat ``cells`` (path loss and shadowing, no fading)."""
-        return (self.snr_ul_db if direction == "ul" else self.snr_dl_db)[np.asarray(cells, dtype=np.int64)]
-
     def mean_linear(self, cells, direction: str = "ul") -> np.ndarray:
         return (self.snr_ul if direction == "ul" else self.snr_dl)[np.asarray(cells, dtype=np.int64)]
 
