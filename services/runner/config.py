@@ -72,9 +72,11 @@ class RunConfig:
             raise ConfigError(f"mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.controller not in CONTROLLERS:
             raise ConfigError(f"controller: unknown {self.controller!r} (known: {', '.join(sorted(CONTROLLERS))})")
+        CONTROLLERS[self.controller]  # a plugin is imported and checked here: a broken one fails validation
         if self.local is not None:
-            onboard = sorted(name for name, spec in CONTROLLERS.items() if spec.cloud is None)
-            if not isinstance(self.local, str) or self.local not in onboard:
+            if not isinstance(self.local, str) or self.local not in CONTROLLERS \
+                    or CONTROLLERS[self.local].cloud is not None:
+                onboard = sorted(name for name, spec in CONTROLLERS.items() if spec.cloud is None)
                 raise ConfigError(f"local: unknown on-board controller {self.local!r} (known: {', '.join(onboard)})")
         from channel_emulator.schedulers import SCHEDULERS
         from services.radio.config import RadioConfig

@@ -18,18 +18,37 @@ How the table is wired, and why:
   (:attr:`ControllerSpec.cloud_mode`: importing its module, never building it, so no
   checkpoint is loaded per edge).
 
+- **Plugins** (other packages' controllers) come in through the ``cdc.controllers`` entry-point
+  group: ``my-ctl = my_pkg.module:SPEC``, ``SPEC`` a :class:`ControllerSpec` built like the
+  entries below (its edge an edge controller class, its cloud a function returning the cloud
+  class; the two interfaces are ``EdgeController`` and ``CloudController`` in
+  ``services/mapf/controller.py``). :data:`CONTROLLERS` lists them beside the project's own;
+  reading the entry points imports no plugin, and a built-in name never reads them. A plugin is
+  imported and checked when first looked up; a broken one (import error, not a spec, a class
+  lacking part of its interface) is a one-line :class:`PluginError` naming it. Its edge class is
+  not in ``edge_agent``'s table, so edges get it as ``--local module:Class``.
+
 Every entry's module exists, so a missing one is an error (tests/test_registry.py), never a
 silently absent controller.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Callable
 
 from edge_agent.controllers import edge_ref
 from edge_agent.local_astar import AStarPlain, LocalAStar
 from edge_agent.local_gru import LocalGru, LocalGruNoIL
 from edge_agent.stay import Stay
+from services.mapf.controller import CloudController, EdgeController
+from services.mapf.grid import ConfigError
+
+if TYPE_CHECKING:
+    from importlib.metadata import EntryPoint
+
+PLUGIN_GROUP = "cdc.controllers"
+CLOUD_MODES = ("override", "residual")
 
 
 @dataclass(frozen=True)
@@ -137,4 +156,108 @@ _ALL = [
 ]
 
 
-CONTROLLERS = {s.name: s for s in _ALL}
+class PluginError(ConfigError):
+    """A controller plugin that cannot be used: one line naming it and what is wrong."""
+
+
+def _lacks(cls, interface) -> list[str]:
+    """The members of protocol ``interface`` (attributes and methods) that class ``cls`` lacks."""
+    names = [*getattr(interface, "__annotations__", {}), *vars(interface)]
+    return [n for n in dict.fromkeys(names) if not n.startswith("_") and not hasattr(cls, n)]
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0]}" if text else type(e).__name__
+
+
+def _checked_cloud(where: str, factory: Callable[[], type]) -> Callable[[], type]:
+    """``factory`` with its result checked: a plugin's cloud class is imported only when wanted."""
+
+    def cloud() -> type:
+        try:
+            cls = factory()
+        except Exception as e:
+            raise PluginError(f"{where}: its cloud class cannot be imported ({_first_line(e)})") from None
+        if not isinstance(cls, type):
+            raise PluginError(f"{where}: its cloud function must return a class, got {type(cls).__name__}")
+        lacks = _lacks(cls, CloudController)
+        if lacks:
+            raise PluginError(f"{where}: cloud class {cls.__qualname__} lacks {', '.join(lacks)}")
+        if cls.mode not in CLOUD_MODES:
+            raise PluginError(f"{where}: cloud class {cls.__qualname__} has mode {cls.mode!r}, "
+                              f"not one of {', '.join(CLOUD_MODES)}")
+        return cls
+
+    return cloud
+
+
+def load_plugin(ep: EntryPoint) -> ControllerSpec:
+    """The :class:`ControllerSpec` entry point ``ep`` names, checked (:class:`PluginError` if not)."""
+    where = f"controller: plugin {ep.name!r} ({ep.value})"
+    try:
+        spec = ep.load()
+    except Exception as e:
+        raise PluginError(f"{where}: cannot be imported ({_first_line(e)})") from None
+    if not isinstance(spec, ControllerSpec):
+        raise PluginError(f"{where}: must name a ControllerSpec (services/runner/controllers.py), "
+                          f"got {type(spec).__name__}")
+    if spec.name != ep.name:
+        raise PluginError(f"{where}: its ControllerSpec is named {spec.name!r}")
+    if not isinstance(spec.edge, type):
+        raise PluginError(f"{where}: its edge must be a class, got {type(spec.edge).__name__}")
+    lacks = _lacks(spec.edge, EdgeController)
+    if lacks:
+        raise PluginError(f"{where}: edge class {spec.edge.__qualname__} lacks {', '.join(lacks)}")
+    if spec.cloud is None:
+        return spec
+    if not callable(spec.cloud):
+        raise PluginError(f"{where}: its cloud must be a function returning the cloud class or None")
+    return replace(spec, cloud=_checked_cloud(where, spec.cloud))
+
+
+class Registry(Mapping):
+    """The project's table, then the plugins of entry-point group ``group``, by name."""
+
+    def __init__(self, builtin: list[ControllerSpec], group: str = PLUGIN_GROUP):
+        self._builtin = {s.name: s for s in builtin}
+        self._group = group
+        self._entry_points: dict[str, EntryPoint] | None = None
+        self._plugins: dict[str, ControllerSpec] = {}
+
+    def plugin_entry_points(self) -> dict[str, EntryPoint]:
+        """The group's entry points by name, read once; imports none of them."""
+        if self._entry_points is None:
+            import importlib.metadata  # ~40 ms: only a name outside the project's table reads the entry points
+
+            found: dict[str, EntryPoint] = {}
+            for ep in importlib.metadata.entry_points(group=self._group):
+                if ep.name in self._builtin:
+                    raise PluginError(f"controller: plugin {ep.name!r} ({ep.value}): the name is a built-in "
+                                      f"controller's")
+                if ep.name in found and found[ep.name].value != ep.value:
+                    raise PluginError(f"controller: plugin {ep.name!r}: registered twice "
+                                      f"({found[ep.name].value}, {ep.value})")
+                found[ep.name] = ep
+            self._entry_points = found
+        return self._entry_points
+
+    def __getitem__(self, name: str) -> ControllerSpec:
+        spec = self._builtin.get(name) or self._plugins.get(name)
+        if spec is None:
+            ep = self.plugin_entry_points()[name]  # KeyError: no such controller
+            spec = self._plugins[name] = load_plugin(ep)
+        return spec
+
+    def __contains__(self, name) -> bool:
+        return name in self._builtin or name in self.plugin_entry_points()
+
+    def __iter__(self) -> Iterator[str]:
+        yield from self._builtin
+        yield from self.plugin_entry_points()
+
+    def __len__(self) -> int:
+        return len(self._builtin) + len(self.plugin_entry_points())
+
+
+CONTROLLERS = Registry(_ALL)
