@@ -1,25 +1,68 @@
-"""Controller registry: a name -> the edge controller and (optionally) the cloud controller.
+"""Controller registry: one explicit table, a name -> the edge controller and (optionally) the cloud controller.
 
 The top floor composes here; ``edge_agent`` and ``cloud_server`` never import each other.
-Controllers are imported when first made (an edge process loads only its own); every entry's
-module exists, so a missing one is an error (tests/test_registry.py), never a silently absent
-controller.
+
+How the table is wired, and why:
+
+- **Edge classes are imported directly.** They are NumPy-only modules of ``edge_agent`` (the
+  ``edge-numpy-only`` contract), cheap to import.
+- **Cloud classes are reached through one small factory each** (``_hybrid()`` runs
+  ``from cloud_server.hybrid import Hybrid`` and returns the class): still plain imports that a
+  reader and the floors contract see, but run only when a cloud controller is wanted. They pull
+  in numba (reservation, PIBT) or torch (hybrid), while this module is imported by every process
+  that validates a run config (world, channel, launcher, CLI, REST); none of those should pay
+  for torch because ``hybrid`` is in the table.
+- **An edge process never imports this module.** The launcher gives it the edge class's name in
+  ``edge_agent/controllers.py`` (``--local NAME``, :attr:`ControllerSpec.edge_ref`), which the
+  edge resolves through that table, and the cloud's ``mode`` read from the cloud *class*
+  (:attr:`ControllerSpec.cloud_mode`: importing its module, never building it, so no
+  checkpoint is loaded per edge).
+
+- **Plugins** (other packages' controllers) come in through the ``cdc.controllers`` entry-point
+  group: ``my-ctl = my_pkg.module:SPEC``, ``SPEC`` a :class:`ControllerSpec` built like the
+  entries below (its edge an edge controller class, its cloud a function returning the cloud
+  class; the two interfaces are ``EdgeController`` and ``CloudController`` in
+  ``services/mapf/controller.py``). :data:`CONTROLLERS` lists them beside the project's own;
+  reading the entry points imports no plugin, and a built-in name never reads them. A plugin is
+  imported and checked when first looked up; a broken one (import error, not a spec, a class
+  lacking part of its interface) is a one-line :class:`PluginError` naming it. Its edge class is
+  not in ``edge_agent``'s table, so edges get it as ``--local module:Class``.
+
+Every entry's module exists, so a missing one is an error (tests/test_registry.py), never a
+silently absent controller.
 """
 from __future__ import annotations
 
-import importlib
-from dataclasses import dataclass
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Callable
+
+from edge_agent.controllers import edge_ref
+from edge_agent.local_astar import AStarPlain, LocalAStar
+from edge_agent.local_gru import LocalGru, LocalGruNoIL
+from edge_agent.stay import Stay
+from services.mapf.controller import CloudController, EdgeController
+from services.mapf.grid import ConfigError
+
+if TYPE_CHECKING:
+    from importlib.metadata import EntryPoint
+
+PLUGIN_GROUP = "cdc.controllers"
+CLOUD_MODES = ("override", "residual")
 
 
 @dataclass(frozen=True)
 class ControllerSpec:
     name: str
-    edge: str  # "module:Class"
-    cloud: str | None = None  # "module:Class" or None for controllers without communication
+    edge: type  # the on-board controller class
+    cloud: Callable[[], type] | None = None  # imports and returns the cloud class; None: no communication
     summary: str = ""
 
     def make_edge(self):
-        return _load(self.edge)()
+        return self.edge()
+
+    def cloud_class(self) -> type | None:
+        return None if self.cloud is None else self.cloud()
 
     def make_cloud(self, run=None, **kwargs):
         """The cloud controller; ``run`` (a RunConfig) gives its ``tau_ms`` and, to a controller
@@ -28,46 +71,193 @@ class ControllerSpec:
             return None
         if run is not None:
             kwargs.setdefault("tau_ms", run.tau_ms)
-        ctl = _load(self.cloud)(**kwargs)
+        ctl = self.cloud_class()(**kwargs)
         if run is not None and hasattr(ctl, "configure"):
             ctl.configure(run)
         return ctl
 
     @property
+    def cloud_mode(self) -> str:
+        """How an edge applies the DL: the cloud class's ``mode`` ("override" | "residual"), or
+        "none" without a cloud side."""
+        return "none" if self.cloud is None else self.cloud_class().mode
+
+    @property
+    def edge_ref(self) -> str:
+        """What the edge process gets as ``--local`` (resolved by ``edge_agent/controllers.py``)."""
+        return edge_ref(self.edge)
+
+    @property
     def allocates_dl(self) -> bool:
         """The cloud side ranks the DL candidates itself (the channel then defers its DL grant)."""
-        return self.cloud is not None and bool(getattr(_load(self.cloud), "allocates", False))
+        return self.cloud is not None and bool(getattr(self.cloud_class(), "allocates", False))
 
 
-def _load(ref: str):
-    mod, cls = ref.split(":")
-    return getattr(importlib.import_module(mod), cls)
+# The cloud classes, each imported when first asked for (numba, torch: see the module docstring).
+def _reservation() -> type:
+    from cloud_server.reservation import ReservationPlanner
+
+    return ReservationPlanner
+
+
+def _odrm_astar() -> type:
+    from cloud_server.odrm_astar import OdrmAStar
+
+    return OdrmAStar
+
+
+def _pibt() -> type:
+    from cloud_server.pibt_controller import PibtController
+
+    return PibtController
+
+
+def _hybrid() -> type:
+    from cloud_server.hybrid import Hybrid
+
+    return Hybrid
+
+
+def _hybrid_snr() -> type:
+    from cloud_server.hybrid import HybridSnr
+
+    return HybridSnr
+
+
+def _hybrid_noeem() -> type:
+    from cloud_server.hybrid import HybridNoEem
+
+    return HybridNoEem
 
 
 _ALL = [
-    ControllerSpec("local-astar", "edge_agent.local_astar:LocalAStar", None,
+    ControllerSpec("local-astar", LocalAStar, None,
                    "follow a shortest path (BFS/A*); no communication"),
-    ControllerSpec("astar-plain", "edge_agent.local_astar:AStarPlain", None,
+    ControllerSpec("astar-plain", AStarPlain, None,
                    "the paper's local A* exactly: next move on the shortest path, no penalty, no escape"),
-    ControllerSpec("local-gru", "edge_agent.local_gru:LocalGru", None,
+    ControllerSpec("local-gru", LocalGru, None,
                    "on-board CNN-GRU policy (behaviour cloning, then actor-critic); NumPy inference"),
-    ControllerSpec("local-gru-noil", "edge_agent.local_gru:LocalGruNoIL", None,
+    ControllerSpec("local-gru-noil", LocalGruNoIL, None,
                    "the CNN-GRU trained by actor-critic from scratch (the paper's no-imitation ablation)"),
-    ControllerSpec("stay", "edge_agent.stay:Stay", None,
+    ControllerSpec("stay", Stay, None,
                    "every robot stays, no computation: measures the emulator's own floor"),
-    ControllerSpec("reserve-astar", "edge_agent.local_astar:LocalAStar", "cloud_server.reservation:ReservationPlanner",
+    ControllerSpec("reserve-astar", LocalAStar, _reservation,
                    "cloud: shortest paths with a one-step reservation table for connected agents"),
-    ControllerSpec("odrm-astar", "edge_agent.local_astar:LocalAStar", "cloud_server.odrm_astar:OdrmAStar",
+    ControllerSpec("odrm-astar", LocalAStar, _odrm_astar,
                    "paper's communication-aware ODrM*+A* baseline (eq. 14)"),
-    ControllerSpec("pibt", "edge_agent.local_astar:LocalAStar", "cloud_server.pibt_controller:PibtController",
+    ControllerSpec("pibt", LocalAStar, _pibt,
                    "cloud: priority inheritance with backtracking over connected agents"),
-    ControllerSpec("hybrid", "edge_agent.local_gru:LocalGru", "cloud_server.hybrid:Hybrid",
+    ControllerSpec("hybrid", LocalGru, _hybrid,
                    "the paper's method: local-gru on board, the cloud's residual Δℓ and event-aware DL allocation"),
-    ControllerSpec("hybrid-snr", "edge_agent.local_gru:LocalGru", "cloud_server.hybrid:HybridSnr",
+    ControllerSpec("hybrid-snr", LocalGru, _hybrid_snr,
                    "hybrid with the DL granted by SNR rank instead of the event-aware score (same checkpoint)"),
-    ControllerSpec("hybrid-noeem", "edge_agent.local_gru:LocalGru", "cloud_server.hybrid:HybridNoEem",
+    ControllerSpec("hybrid-noeem", LocalGru, _hybrid_noeem,
                    "ablation: the cloud residual without the event estimator and the belief (own checkpoint)"),
 ]
 
 
-CONTROLLERS = {s.name: s for s in _ALL}
+class PluginError(ConfigError):
+    """A controller plugin that cannot be used: one line naming it and what is wrong."""
+
+
+def _lacks(cls, interface) -> list[str]:
+    """The members of protocol ``interface`` (attributes and methods) that class ``cls`` lacks."""
+    names = [*getattr(interface, "__annotations__", {}), *vars(interface)]
+    return [n for n in dict.fromkeys(names) if not n.startswith("_") and not hasattr(cls, n)]
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0]}" if text else type(e).__name__
+
+
+def _checked_cloud(where: str, factory: Callable[[], type]) -> Callable[[], type]:
+    """``factory`` with its result checked: a plugin's cloud class is imported only when wanted."""
+
+    def cloud() -> type:
+        try:
+            cls = factory()
+        except Exception as e:
+            raise PluginError(f"{where}: its cloud class cannot be imported ({_first_line(e)})") from None
+        if not isinstance(cls, type):
+            raise PluginError(f"{where}: its cloud function must return a class, got {type(cls).__name__}")
+        lacks = _lacks(cls, CloudController)
+        if lacks:
+            raise PluginError(f"{where}: cloud class {cls.__qualname__} lacks {', '.join(lacks)}")
+        if cls.mode not in CLOUD_MODES:
+            raise PluginError(f"{where}: cloud class {cls.__qualname__} has mode {cls.mode!r}, "
+                              f"not one of {', '.join(CLOUD_MODES)}")
+        return cls
+
+    return cloud
+
+
+def load_plugin(ep: EntryPoint) -> ControllerSpec:
+    """The :class:`ControllerSpec` entry point ``ep`` names, checked (:class:`PluginError` if not)."""
+    where = f"controller: plugin {ep.name!r} ({ep.value})"
+    try:
+        spec = ep.load()
+    except Exception as e:
+        raise PluginError(f"{where}: cannot be imported ({_first_line(e)})") from None
+    if not isinstance(spec, ControllerSpec):
+        raise PluginError(f"{where}: must name a ControllerSpec (services/runner/controllers.py), "
+                          f"got {type(spec).__name__}")
+    if spec.name != ep.name:
+        raise PluginError(f"{where}: its ControllerSpec is named {spec.name!r}")
+    if not isinstance(spec.edge, type):
+        raise PluginError(f"{where}: its edge must be a class, got {type(spec.edge).__name__}")
+    lacks = _lacks(spec.edge, EdgeController)
+    if lacks:
+        raise PluginError(f"{where}: edge class {spec.edge.__qualname__} lacks {', '.join(lacks)}")
+    if spec.cloud is None:
+        return spec
+    if not callable(spec.cloud):
+        raise PluginError(f"{where}: its cloud must be a function returning the cloud class or None")
+    return replace(spec, cloud=_checked_cloud(where, spec.cloud))
+
+
+class Registry(Mapping):
+    """The project's table, then the plugins of entry-point group ``group``, by name."""
+
+    def __init__(self, builtin: list[ControllerSpec], group: str = PLUGIN_GROUP):
+        self._builtin = {s.name: s for s in builtin}
+        self._group = group
+        self._entry_points: dict[str, EntryPoint] | None = None
+        self._plugins: dict[str, ControllerSpec] = {}
+
+    def plugin_entry_points(self) -> dict[str, EntryPoint]:
+        """The group's entry points by name, read once; imports none of them."""
+        if self._entry_points is None:
+            import importlib.metadata  # ~40 ms: only a name outside the project's table reads the entry points
+
+            found: dict[str, EntryPoint] = {}
+            for ep in importlib.metadata.entry_points(group=self._group):
+                if ep.name in self._builtin:
+                    raise PluginError(f"controller: plugin {ep.name!r} ({ep.value}): the name is a built-in "
+                                      f"controller's")
+                if ep.name in found and found[ep.name].value != ep.value:
+                    raise PluginError(f"controller: plugin {ep.name!r}: registered twice "
+                                      f"({found[ep.name].value}, {ep.value})")
+                found[ep.name] = ep
+            self._entry_points = found
+        return self._entry_points
+
+    def __getitem__(self, name: str) -> ControllerSpec:
+        spec = self._builtin.get(name) or self._plugins.get(name)
+        if spec is None:
+            ep = self.plugin_entry_points()[name]  # KeyError: no such controller
+            spec = self._plugins[name] = load_plugin(ep)
+        return spec
+
+    def __contains__(self, name) -> bool:
+        return name in self._builtin or name in self.plugin_entry_points()
+
+    def __iter__(self) -> Iterator[str]:
+        yield from self._builtin
+        yield from self.plugin_entry_points()
+
+    def __len__(self) -> int:
+        return len(self._builtin) + len(self.plugin_entry_points())
+
+
+CONTROLLERS = Registry(_ALL)
