@@ -13,9 +13,11 @@ import time
 
 import numpy as np
 
+from services.bus.inbox import StepInbox
 from services.bus.keys import edge_partition
 from services.bus.node import Node
-from services.bus.timing import StepTiming, remaining_s, sleep_until
+from services.bus.schemas import Kind
+from services.bus.timing import StepTiming, sleep_until
 from services.mapf.grid import Grid
 
 
@@ -25,7 +27,7 @@ def _idle(node: Node) -> dict:
     node.announce("channel")
     while True:
         item = node.get(0.1)
-        if item and item[0] == "control" and item[1]["cmd"] == "quit":
+        if item and item[0] == Kind.CONTROL and item[1]["cmd"] == "quit":
             return {"steps": 0, "bad_messages": node.bad_messages}
 
 
@@ -41,8 +43,9 @@ class ChannelLoop:
     """The channel's step as a state machine on its main thread: ``state`` (the step's positions:
     UL grants out) -> ``uplink`` (UL batches until every live granted edge sent or the UL
     deadline; FBL draws) -> ``cloud`` (delivered UL to the cloud, its DL batch until the cloud
-    deadline) -> ``downlink`` (DL FBL draws, DL batches to the edges, the step's counts). Messages
-    for a later step wait in a buffer; those for a step already closed are dropped."""
+    deadline) -> ``downlink`` (DL FBL draws, DL batches to the edges, the step's counts). The main
+    thread pumps the node's queue into a step inbox and takes each stage's messages from it:
+    messages for a later step wait there; those for an earlier step are dropped (and counted)."""
 
     def __init__(self, node: Node, cfg, grid: Grid, timing: StepTiming, hidden_dim: int = 0, defer_dl: bool = False):
         from .core import ChannelCore
@@ -60,8 +63,8 @@ class ChannelLoop:
         node.watch_alive()
         node.declare(keys.grants, keys.ulrx, keys.metrics, *(keys.dl(k) for k in range(len(parts))))
         node.announce("channel")
-        self.buffered: dict[tuple[str, int], list] = {}
-        self.last_t = -1
+        # (msg, recv_ns) by kind and step; the open step's messages are held too: each stage takes its own
+        self.inbox = StepInbox(hold_current=True)
         self.stats = {"steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0,
                       "cloud_late_steps": 0, "grants_late_steps": 0, "late_steps": [],
                       "exchanges": {"attempted": 0, "delivered": 0, "lost_fbl": 0, "lost_deadline": 0}}
@@ -77,51 +80,33 @@ class ChannelLoop:
             pass
         self.stats.update(self.core.link_totals())
         self.stats["bad_messages"] = self.node.bad_messages
+        self.stats["late_messages"] = self.inbox.late_total
         return self.stats
 
-    # ------------------------------------------------------------------ inbox
-    def _take(self, kind: str, t: int | None):
-        """The buffered message of ``kind`` for step ``t`` (None: the earliest step not yet run)."""
-        if t is None:
-            ts = sorted(mt for (k, mt) in self.buffered if k == kind and mt > self.last_t)
-            return self.buffered.pop((kind, ts[0]))[0] if ts else None
-        lst = self.buffered.get((kind, t))
-        if lst:
-            item = lst.pop(0)
-            if not lst:
-                del self.buffered[(kind, t)]
-            return item
-        return None
-
     def _pump(self, timeout: float) -> None:
-        """Move one inbox item into the buffer; raises :class:`_Quit` on quit."""
+        """Move one item of the node's queue into the step inbox; raises :class:`_Quit` on quit."""
         item = self.node.get(timeout)
         if item is None:
             return
         kind, msg, recv_ns, _ = item
-        if kind == "control":
+        if kind == Kind.CONTROL:
             if msg["cmd"] == "quit":
                 raise _Quit
             return
-        mt = int(msg.get("t", -1))
-        if mt >= self.last_t:
-            self.buffered.setdefault((kind, mt), []).append((msg, recv_ns))
+        self.inbox.put(kind, int(msg.get("t", -1)), (msg, recv_ns))
 
     # ------------------------------------------------------------------ stages
     def _state(self) -> tuple[int, int, set[int]]:
         """Wait for the next step's ``state``; send its UL grants. Returns t, t0 and the edges
         whose agents were granted."""
-        item = self._take("state", None)
-        while item is None:
-            self._pump(0.05)
-            item = self._take("state", None)
-        st, _ = item
-        t, t0 = int(st["t"]), int(st["t0"])
-        self.last_t = t
-        for key in [k for k in self.buffered if k[1] < t]:
-            del self.buffered[key]
+        inbox = self.inbox
+        inbox.wait_until(None, lambda: inbox.earliest(Kind.STATE) is not None, self._pump)
+        t = inbox.earliest(Kind.STATE)
+        st, _ = inbox.take(Kind.STATE, t)
+        inbox.begin(t)
+        t0 = int(st["t0"])
         ul_ids, ul_rbs = self.core.begin(t, np.asarray(st["pos"], np.int64))
-        self.node.publish(self.keys.grants, "grants", t=t, ul_ids=ul_ids, ul_rbs=ul_rbs)
+        self.node.publish(self.keys.grants, Kind.GRANTS, t=t, ul_ids=ul_ids, ul_rbs=ul_rbs)
         ul_deadline = self.timing.deadline_ns(t0, "ul")
         if len(ul_ids) and ul_deadline is not None and time.time_ns() > ul_deadline:
             # Grants after the UL deadline: the edges have already acted locally and send nothing.
@@ -138,10 +123,10 @@ class ChannelLoop:
         late: set[int] = set()
         got: set[int] = set()
         last_arrival = 0
-        while True:
-            item = self._take("ulb", t)
-            if item is not None:
-                msg, recv_ns = item
+
+        def every_live_edge_sent() -> bool:
+            nonlocal last_arrival
+            for msg, recv_ns in self.inbox.take_all(Kind.ULB, t):
                 e = int(msg["edge"])
                 got.add(e)
                 self.stats["ul_latency_s"].append((recv_ns - int(msg.get("sent_ns", recv_ns))) / 1e9)
@@ -153,14 +138,9 @@ class ChannelLoop:
                         packets[a] = b
                         if ul_deadline is not None and arrive > ul_deadline:
                             late.add(a)
-                continue
-            alive = {k for k in want if f"edge/{k}" in self.node.alive()}
-            if alive <= got:
-                break
-            wait = remaining_s(ul_deadline)
-            if wait == 0.0:
-                break
-            self._pump(min(wait, 0.05))
+            return {k for k in want if f"edge/{k}" in self.node.alive()} <= got
+
+        self.inbox.wait_until(ul_deadline, every_live_edge_sent, self._pump)
         if not self.timing.lockstep and last_arrival:
             sleep_until(min(last_arrival, ul_deadline))
         if late:
@@ -173,24 +153,23 @@ class ChannelLoop:
         if "cloud" not in self.node.alive():
             return None, None
         sent = time.time_ns()
-        self.node.publish(self.keys.ulrx, "ulrx", t=t, packets=delivered, answer=answer, sent_ns=sent)
+        self.node.publish(self.keys.ulrx, Kind.ULRX, t=t, packets=delivered, answer=answer, sent_ns=sent)
         cloud_deadline = self.timing.deadline_ns(t0, "cloud")
         dl_packets = scores = None
-        while True:
-            item = self._take("dltx", t)
+
+        def answered_or_gone() -> bool:
+            nonlocal dl_packets, scores
+            item = self.inbox.take(Kind.DLTX, t)
             if item is not None:
                 msg, recv_ns = item
                 self.stats["cloud_latency_s"].append((recv_ns - sent) / 1e9)
                 if cloud_deadline is None or recv_ns <= cloud_deadline:
                     dl_packets = {int(a): b for a, b in msg["packets"].items()}
                     scores = _scores(msg.get("scores"), self.cfg.agents)
-                break
-            if "cloud" not in self.node.alive():
-                break
-            wait = remaining_s(cloud_deadline)
-            if wait == 0.0:
-                break
-            self._pump(min(wait, 0.05))
+                return True
+            return "cloud" not in self.node.alive()
+
+        self.inbox.wait_until(cloud_deadline, answered_or_gone, self._pump)
         if dl_packets is None and len(answer):
             self.stats["cloud_late_steps"] += 1
         return dl_packets, scores
@@ -205,14 +184,14 @@ class ChannelLoop:
             per_edge.setdefault(int(self.edge_of[a]), {})[a] = b
         now = time.time_ns()
         for k, pk in per_edge.items():
-            self.node.publish(self.keys.dl(k), "dl", t=t, packets=pk, sent_ns=now, deliver_ns=now)
+            self.node.publish(self.keys.dl(k), Kind.DL, t=t, packets=pk, sent_ns=now, deliver_ns=now)
         counts = self.core.step_counts()
         for k2 in self.stats["exchanges"]:
             self.stats["exchanges"][k2] += counts["exchanges"].get(k2, 0)
         if counts["exchanges"]["lost_deadline"]:
             self.stats["late_steps"].append(t)
         g, o = self.core.step_record()
-        self.node.publish(self.keys.metrics, "metrics", t=t, source="channel", grants=g, outcomes=o,
+        self.node.publish(self.keys.metrics, Kind.METRICS, t=t, source="channel", grants=g, outcomes=o,
                           counts=counts["exchanges"])
         self.stats["steps"] += 1
 

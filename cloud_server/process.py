@@ -12,7 +12,9 @@ import time
 
 import numpy as np
 
+from services.bus.inbox import POLL_S, StepInbox
 from services.bus.node import Node
+from services.bus.schemas import Kind
 from services.mapf.grid import Grid
 from services.mapf.heuristics import DistanceCache
 
@@ -38,39 +40,37 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
         node.subscribe(key)
     node.declare(keys.dltx)
     node.announce("cloud")
-    goals: dict[int, np.ndarray] = {}
-    pending: dict[int, dict] = {}
+    # A step is planned once both its goals and the channel's delivered UL are in, earliest first.
+    inbox = StepInbox(hold_current=True)
     stats = {"steps": 0, "compute_s": [], "bad_ul": 0}
     while True:
-        item = node.get(0.05)
+        item = node.get(POLL_S)
         if item is None:
             continue
         kind, msg, recv_ns, _ = item
-        if kind == "control" and msg["cmd"] == "quit":
+        if kind == Kind.CONTROL and msg["cmd"] == "quit":
             break
-        if kind == "goals":
-            goals[int(msg["t"])] = np.asarray(msg["goals"], np.int64)
-        elif kind == "ulrx":
-            pending[int(msg["t"])] = msg
-        for t in sorted(t for t in pending if t in goals):
-            m = pending.pop(t)
+        if kind in (Kind.GOALS, Kind.ULRX):
+            inbox.put(kind, int(msg["t"]), msg)
+        for t in inbox.ready(Kind.ULRX, Kind.GOALS):
+            m, goals = inbox.take(Kind.ULRX, t), np.asarray(inbox.take(Kind.GOALS, t)["goals"], np.int64)
+            inbox.begin(t)
             c0 = time.perf_counter()
             ul = {int(a): b for a, b in m["packets"].items()}
             reported, bad = belief.update(t, ul, grid.width)
             answer = np.zeros(num_agents, bool)
             ans = np.asarray(m["answer"], np.int64)
             answer[ans[(ans >= 0) & (ans < num_agents)]] = True
-            view = belief.view(t, goals[t], reported, answer)
+            view = belief.view(t, goals, reported, answer)
             out, scores = dl_batch(t, controller, view, ul_peers(ul))
             compute = time.perf_counter() - c0
-            node.publish(keys.dltx, "dltx", t=t, packets=out, compute_s=compute, sent_ns=time.time_ns(),
+            node.publish(keys.dltx, Kind.DLTX, t=t, packets=out, compute_s=compute, sent_ns=time.time_ns(),
                          scores=None if scores is None else scores.tolist())
             stats["compute_s"].append(compute)
             stats["bad_ul"] += bad
             stats["steps"] += 1
-            for old in [k for k in goals if k <= t]:
-                del goals[old]
     stats["bad_messages"] = node.bad_messages
+    stats["late_messages"] = inbox.late_total
     if hasattr(controller, "summary"):
         stats["controller"] = controller.summary()
     return stats

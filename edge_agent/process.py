@@ -29,7 +29,9 @@ import time
 
 import numpy as np
 
+from services.bus.inbox import CURRENT, FUTURE, POLL_S, StepInbox
 from services.bus.node import Node
+from services.bus.schemas import Kind
 from services.bus.timing import StepTiming
 from services.mapf.grid import Grid
 from services.mapf.fields import FieldCache
@@ -37,7 +39,7 @@ from services.mapf.fields import FieldCache
 from . import core
 
 IDLE_WAIT_S = 0.5
-LIVE_POLL_S = 0.05  # lockstep d2d wait: how often an edge re-checks which needed edges are alive
+LIVE_POLL_S = POLL_S  # lockstep d2d wait: how often an edge re-checks which needed edges are alive
 
 
 class _Step:
@@ -75,12 +77,12 @@ class EdgeLoop:
         self.edge_of = np.full(max(r.stop for r in parts), -1, np.int64)
         for k, r in enumerate(parts):
             self.edge_of[r.start:r.stop] = k
-        self.d2d_buffered: dict[int, dict[int, tuple]] = {}  # t -> source edge -> (ids, hidden)
         self.d2d_unheard: tuple[int, set[int]] = (-1, set())  # (t, edges whose rows went out as zeros)
         self.cond = threading.Condition(threading.Lock())
         self.cur: _Step | None = None
-        self.last_t = -1
-        self.buffered: dict[tuple[str, int], dict] = {}
+        # grants and DL of a later step wait here (and d2d: (source edge, ids, hidden)); the open
+        # step is the inbox's exactly while ``cur`` is set
+        self.inbox = StepInbox()
         self.quit = False
         self.steps_limit: int | None = None
         self.stats = {"steps": 0, "ul_sent": 0, "dl_applied": 0, "dl_late": 0, "dl_missing": 0, "compute_s": [],
@@ -96,37 +98,32 @@ class EdgeLoop:
         try:
             self._on_message(kind, msg, recv_ns)
         finally:
+            self.stats["late_messages"] = self.inbox.late_total
             self.stats["handler_cpu_s"] += time.thread_time() - c0
 
     def _on_message(self, kind: str, msg: dict, recv_ns: int) -> None:
         with self.cond:
-            if kind == "control":
+            if kind == Kind.CONTROL:
                 if msg["cmd"] == "quit":
                     self.quit = True
                     self.cond.notify()
                 return
             msg["_recv_ns"] = recv_ns
             t = int(msg.get("t", -1))
-            if kind == "obs":
+            if kind == Kind.OBS:
                 self._start(msg, t)
-            elif kind == "d2d":
+            elif kind == Kind.D2D:
                 self._on_d2d(msg, t)
-            elif self.cur is not None and self.cur.t == t:
+            elif self.inbox.put(kind, t, msg) == CURRENT:  # (a later step's: held; a closed one's: late)
                 self._advance(kind, msg)
-            elif t > self.last_t:
-                self.buffered[(kind, t)] = msg
-            else:
-                self.stats["late_messages"] += 1  # for a step already closed: dropped
 
     def _start(self, msg: dict, t: int) -> None:
-        if t <= self.last_t:
-            self.stats["late_messages"] += 1
+        if not self.inbox.newer(t):
+            self.inbox.count_late(Kind.OBS)
             return
         if self.cur is not None:  # a newer step began before this one closed
             self._close_missing(newer=True)
-        self.last_t = t
-        for key in [key for key in self.buffered if key[1] < t]:
-            del self.buffered[key]
+        self.inbox.begin(t)
         t0 = int(msg["t0"])
         self.stats["obs_latency_s"].append((msg["_recv_ns"] - t0) / 1e9)
         obs = msg["obs"]
@@ -136,18 +133,16 @@ class EdgeLoop:
         st = _Step(t, t0, obs, local, time.perf_counter() - c0, hidden)
         if hidden is not None:
             self._send_d2d(st)
-            for old in [k for k in self.d2d_buffered if k < t]:
-                del self.d2d_buffered[old]
-            st.heard = self.d2d_buffered.pop(t, {})
+            st.heard = {src: (ids, h) for src, ids, h in self.inbox.take_all(Kind.D2D, t)}
         if not self.has_cloud:
             self._finish(st, local)
             return
         st.stage = "grants"
         st.deadline = self.timing.deadline_ns(t0, "ul")
         self.cur = st
-        g = self.buffered.pop(("grants", t), None)
+        g = self.inbox.take(Kind.GRANTS, t)
         if g is not None:
-            self._advance("grants", g)
+            self._advance(Kind.GRANTS, g)
         else:
             self.cond.notify()  # the time keeper picks up the new deadline
 
@@ -166,7 +161,7 @@ class EdgeLoop:
         edges, rows = pairs // obs.n, pairs % obs.n
         for e in np.unique(edges).tolist():
             r = rows[edges == e]
-            self.node.publish(self.keys.d2d(e), "d2d", t=st.t, edge=self.edge_index,
+            self.node.publish(self.keys.d2d(e), Kind.D2D, t=st.t, edge=self.edge_index,
                               ids=np.ascontiguousarray(obs.agent_ids[r], np.int64),
                               hidden=np.ascontiguousarray(st.hidden[r], np.float32))
             self.stats["d2d_sent"] += 1
@@ -187,12 +182,13 @@ class EdgeLoop:
             self.stats["d2d_bad"] += 1
             return
         st = self.cur
-        if st is not None and st.t == t and st.stage in ("d2d", "grants"):
+        where = self.inbox.classify(t)
+        if where == CURRENT and st.stage in ("d2d", "grants"):
             st.heard[src] = (ids, hidden)
             if st.stage == "d2d" and self._d2d_complete(st):
                 self._send_ul(st)
-        elif t > self.last_t:  # before this step's observations: kept for it
-            self.d2d_buffered.setdefault(t, {})[src] = (ids, hidden)
+        elif where == FUTURE:  # before this step's observations: kept for it
+            self.inbox.hold(Kind.D2D, t, (src, ids, hidden))
         elif self.d2d_unheard[0] == t and src in self.d2d_unheard[1]:
             self.stats["d2d_late"] += 1  # needed, but the UL had gone out without it
         # (else: a step that needed nothing from this edge, e.g. none of its agents was granted)
@@ -219,21 +215,21 @@ class EdgeLoop:
                 if missing:
                     self.d2d_unheard = (st.t, st.sources - set(st.heard))
         pk = core.ul_packets(st.obs, st.granted, st.hidden, self.grid.width, heard)
-        self.node.publish(self.keys.ulb(self.edge_index), "ulb", t=st.t, edge=self.edge_index, packets=pk,
+        self.node.publish(self.keys.ulb(self.edge_index), Kind.ULB, t=st.t, edge=self.edge_index, packets=pk,
                           sent_ns=time.time_ns())
         self.stats["ul_sent"] += len(pk)
         st.stage = "dl"
         st.deadline = self.timing.deadline_ns(st.t0, "dl")
-        d = self.buffered.pop(("dl", st.t), None)
+        d = self.inbox.take(Kind.DL, st.t)
         if d is not None:
-            self._advance("dl", d)
+            self._advance(Kind.DL, d)
         else:
             self.cond.notify()
 
     # ------------------------------------------------------------ the step's stages
     def _advance(self, kind: str, msg: dict) -> None:
         st = self.cur
-        if kind == "grants" and st.stage == "grants":
+        if kind == Kind.GRANTS and st.stage == "grants":
             granted = np.isin(st.obs.agent_ids, np.asarray(msg["ul_ids"], np.int64))
             if not granted.any():
                 self._finish(st, st.local)
@@ -249,7 +245,7 @@ class EdgeLoop:
                     self.cond.notify()  # the time keeper picks up the new deadline (or polls liveness)
                     return
             self._send_ul(st)
-        elif kind == "dl" and st.stage == "dl":
+        elif kind == Kind.DL and st.stage == "dl":
             recv = msg["_recv_ns"]
             arrive = max(int(msg.get("deliver_ns", recv)), recv)
             self.stats["dl_latency_s"].append((recv - int(msg.get("sent_ns", recv))) / 1e9)
@@ -277,13 +273,14 @@ class EdgeLoop:
 
     def _finish(self, st: _Step, logits: np.ndarray, dl_ok: np.ndarray | None = None, dl_late: int = 0) -> None:
         actions = core.select(self.seed, st.obs, logits, self.controller.sample)
-        self.node.publish(self.keys.intent(self.edge_index), "intent", t=st.t, edge=self.edge_index,
+        self.node.publish(self.keys.intent(self.edge_index), Kind.INTENT, t=st.t, edge=self.edge_index,
                           ids=st.obs.agent_ids, actions=actions,
                           dl_ok=dl_ok if dl_ok is not None else _NO_IDS, compute_s=st.compute, dl_late=dl_late,
                           sent_ns=time.time_ns())
         self.stats["compute_s"].append(st.compute)
         self.stats["steps"] += 1
         self.cur = None
+        self.inbox.close()
         if self.steps_limit is not None and self.stats["steps"] >= self.steps_limit:
             self.cond.notify()  # (otherwise the time keeper sleeps on: no wake-up per step)
 
@@ -302,7 +299,7 @@ class EdgeLoop:
                         continue
                     self.cond.wait(IDLE_WAIT_S)
                     continue
-                wait = (deadline - time.time_ns()) / 1e9
+                wait = self.inbox.remaining_s(deadline)
                 if wait > 0:
                     self.cond.wait(wait)
                     continue

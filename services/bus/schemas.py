@@ -35,19 +35,36 @@ from services.mapf.controller import Observation
 VERSION = 2  # 2: observations travel as packed per-agent rows (one buffer, not 11 arrays)
 MAX_MESSAGE_BYTES = 16 * 2**20
 
+
+class Kind:
+    """The message kinds (a message's ``k``), one name each: what the role loops dispatch on."""
+    OBS = "obs"
+    STATE = "state"
+    GOALS = "goals"
+    GRANTS = "grants"
+    ULB = "ulb"
+    ULRX = "ulrx"
+    DLTX = "dltx"
+    DL = "dl"
+    INTENT = "intent"
+    D2D = "d2d"
+    METRICS = "metrics"
+    CONTROL = "control"
+
+
 REQUIRED = {
-    "obs": ("t", "t0", "fov_shape", "rows", "peers"),
-    "state": ("t", "pos", "goals", "completed", "done"),
-    "goals": ("t", "goals"),
-    "grants": ("t", "ul_ids", "ul_rbs"),
-    "ulb": ("t", "edge", "packets"),
-    "ulrx": ("t", "packets", "answer"),
-    "dltx": ("t", "packets", "compute_s"),
-    "dl": ("t", "packets"),
-    "intent": ("t", "edge", "ids", "actions"),
-    "d2d": ("t", "edge", "ids", "hidden"),
-    "metrics": ("t",),
-    "control": ("cmd",),
+    Kind.OBS: ("t", "t0", "fov_shape", "rows", "peers"),
+    Kind.STATE: ("t", "pos", "goals", "completed", "done"),
+    Kind.GOALS: ("t", "goals"),
+    Kind.GRANTS: ("t", "ul_ids", "ul_rbs"),
+    Kind.ULB: ("t", "edge", "packets"),
+    Kind.ULRX: ("t", "packets", "answer"),
+    Kind.DLTX: ("t", "packets", "compute_s"),
+    Kind.DL: ("t", "packets"),
+    Kind.INTENT: ("t", "edge", "ids", "actions"),
+    Kind.D2D: ("t", "edge", "ids", "hidden"),
+    Kind.METRICS: ("t",),
+    Kind.CONTROL: ("cmd",),
 }
 
 
@@ -102,7 +119,7 @@ def decode(data: bytes, expect: str | None = None) -> dict:
     for name in REQUIRED[kind]:
         if name not in msg:
             raise WireError(f"{kind} message lacks field {name!r}")
-    if kind == "obs":
+    if kind == Kind.OBS:
         msg["obs"] = _unpack_obs(msg)
     return msg
 
@@ -145,7 +162,7 @@ def encode_obs_batch(t: int, t0: int, obs, parts) -> list[bytes]:
     out = []
     for r in parts:
         a, b = int(ptr[r.start]), int(ptr[r.stop])
-        out.append(msgpack.packb({"v": VERSION, "k": "obs", "t": int(t), "t0": int(t0), "fov_shape": fov_shape,
+        out.append(msgpack.packb({"v": VERSION, "k": Kind.OBS, "t": int(t), "t0": int(t0), "fov_shape": fov_shape,
                                   "rows": rows[r.start:r.stop].tobytes(), "peers": peers[a:b].tobytes()},
                                  use_bin_type=True))
     return out

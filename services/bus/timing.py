@@ -44,13 +44,6 @@ class StepTiming:
         return {k: getattr(self, k) for k in ("tpkt", "d2d", "ul", "cloud", "dl", "intent", "air_s", "lockstep")}
 
 
-def remaining_s(deadline_ns: int | None, default: float = 0.05) -> float | None:
-    """Seconds until a deadline (None: wait as long as needed, in slices of ``default``)."""
-    if deadline_ns is None:
-        return default
-    return max(0.0, (deadline_ns - time.time_ns()) / 1e9)
-
-
 SPIN_S = 0.002
 
 

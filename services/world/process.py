@@ -17,8 +17,10 @@ import numpy as np
 
 from services.bus.keys import edge_partition
 from services.bus import schemas
+from services.bus.inbox import CURRENT, POLL_S, StepInbox
 from services.bus.node import Node
-from services.bus.timing import StepTiming, remaining_s, sleep_until
+from services.bus.schemas import Kind
+from services.bus.timing import StepTiming, sleep_until
 from services.runner.batch import StepRecord, build_world
 from services.runner.config import RunConfig
 from services.runner.summary import Metrics
@@ -77,10 +79,10 @@ class WorldLoop:
         """The launcher's start (sent once every process is alive): its ``start_ns``; None on quit."""
         deadline = time.monotonic() + start_timeout
         while True:
-            item = self.node.get(0.05)
-            if item and item[0] == "control" and item[1]["cmd"] == "start":
+            item = self.node.get(POLL_S)
+            if item and item[0] == Kind.CONTROL and item[1]["cmd"] == "start":
                 return int(item[1].get("start_ns") or time.time_ns())
-            if item and item[0] == "control" and item[1]["cmd"] == "quit":
+            if item and item[0] == Kind.CONTROL and item[1]["cmd"] == "quit":
                 return None
             if time.monotonic() > deadline:
                 raise TimeoutError("world: no start message")
@@ -103,7 +105,8 @@ class WorldLoop:
             if (name.startswith("edge/") or name in ("cloud", "channel")) and not (t == 0 and up):
                 fault = {"t": t, "process": name, "event": "join" if up else "leave"}
                 self.faults.append(fault)
-                self.node.publish(self.keys.metrics, "metrics", source="fault", **fault)  # -> /faults in the recording
+                # -> /faults in the recording
+                self.node.publish(self.keys.metrics, Kind.METRICS, source="fault", **fault)
 
     def _clock(self, t: int) -> tuple[int, list[bytes], tuple[bytes, bytes]]:
         """The step's start ``t0`` and its encoded messages (the observations of step t depend
@@ -140,18 +143,17 @@ class WorldLoop:
     def _collect(self, t: int, t0: int) -> bool:
         """Wait for the step's intents; True when every live edge answered before the deadline."""
         intents = self.intents
-        intent_deadline = self.timing.deadline_ns(t0, "intent")
         intents.begin(t, self._live_edges())
-        while not intents.complete.is_set():
-            wait = remaining_s(intent_deadline)
-            if wait == 0.0:
-                break
-            intents.complete.wait(min(wait, 0.05))
+
+        def wait(s: float) -> None:
+            intents.complete.wait(s)
             if _quit_requested(self.node):
                 self.quit_requested = True
-                break
-            # An edge that left (or came back) changes whom the step waits for.
-            intents.expect(self._live_edges())
+            else:  # an edge that left (or came back) changes whom the step waits for
+                intents.expect(self._live_edges())
+
+        intents.inbox.wait_until(self.timing.deadline_ns(t0, "intent"),
+                                 lambda: intents.complete.is_set() or self.quit_requested, wait)
         return intents.complete.is_set()
 
     def _apply(self, t: int, t0: int, complete: bool, published_ns: int) -> None:
@@ -172,7 +174,7 @@ class WorldLoop:
         rec = StepRecord(info.t, info, env.pos.copy(), env.goals.copy(), env.episode.completed,
                          _LinkView(connected, {"connected": int(connected.sum())}), {"step": busy})
         self.metrics.add(rec)
-        self.node.publish(self.keys.metrics, "metrics", t=t, source="world", tnct=int(env.episode.completed),
+        self.node.publish(self.keys.metrics, Kind.METRICS, t=t, source="world", tnct=int(env.episode.completed),
                           completed=int(info.completed.sum()), connected=np.flatnonzero(connected).astype(np.int64),
                           pos=env.pos, goals=env.goals, missing_intents=missing, step_s=busy,
                           events=info.events, wait=info.wait, actions=info.actions,
@@ -191,7 +193,7 @@ class WorldLoop:
                             "last_error": node.last_error, "stopped": self.quit_requested,
                             "clock_slips": self.clock_slips}
         summary["series"] = self.metrics.series
-        node.publish(self.keys.metrics, "metrics", t=env.t, source="world", final=True, summary=summary)
+        node.publish(self.keys.metrics, Kind.METRICS, t=env.t, source="world", final=True, summary=summary)
         return summary
 
 
@@ -199,8 +201,8 @@ def _encode_step(env, t: int, t0: int, parts) -> tuple[list[bytes], tuple[bytes,
     """Step t's observations (one message per edge process), the task manager's ``goals`` and the
     ground-truth ``state``."""
     batch = schemas.encode_obs_batch(t, t0, env.observe(), parts)
-    goals = schemas.encode("goals", t=t, goals=env.goals)
-    state = schemas.encode("state", t=t, t0=t0, pos=env.pos, goals=env.goals, completed=env.episode.completed,
+    goals = schemas.encode(Kind.GOALS, t=t, goals=env.goals)
+    state = schemas.encode(Kind.STATE, t=t, t0=t0, pos=env.pos, goals=env.goals, completed=env.episode.completed,
                            done=False)
     return batch, (goals, state)
 
@@ -210,26 +212,27 @@ def _quit_requested(node: Node) -> bool:
         item = node.get(0)
         if item is None:
             return False
-        if item[0] == "control" and item[1]["cmd"] == "quit":
+        if item[0] == Kind.CONTROL and item[1]["cmd"] == "quit":
             return True
 
 
 class _Intents:
     """Collects one step's intents on zenoh's callback thread; ``complete`` is set once every
     expected edge has answered, so the world's main thread wakes once per step, not once per
-    edge. Intents for a later step wait in ``pending``; those for a closed step count as late."""
+    edge. Intents for a later step wait in the step inbox; those for a closed step count as late."""
 
     def __init__(self, num_agents: int):
         self.n = num_agents
         self.lock = threading.Lock()
         self.complete = threading.Event()
-        self.pending: dict[int, list] = {}
+        self.inbox = StepInbox()
         self.on_time_total = 0
-        self.late_total = 0
-        self.t = -1
-        self.open = False
-        self.late = 0  # late arrivals since the last close (charged to the step being closed)
+        self._late_closed = 0  # late arrivals up to the last close (the rest are charged to the step being closed)
         self._reset()
+
+    @property
+    def late_total(self) -> int:
+        return self.inbox.late_total
 
     def _reset(self) -> None:
         self.actions = np.zeros(self.n, np.int64)
@@ -243,9 +246,9 @@ class _Intents:
     def begin(self, t: int, expected: set[int]) -> None:
         with self.lock:
             self._reset()
-            self.t, self.open = t, True
+            self.inbox.begin(t)
             self.complete.clear()
-            for msg, recv_ns in self.pending.pop(t, []):
+            for msg, recv_ns in self.inbox.take_all(Kind.INTENT, t):
                 self._take(msg, recv_ns)
             self.expected = expected
             if expected <= self.got:
@@ -258,16 +261,10 @@ class _Intents:
                 self.complete.set()
 
     def on_message(self, kind: str, msg: dict, recv_ns: int) -> None:
-        if kind != "intent":
+        if kind != Kind.INTENT:
             return
         with self.lock:
-            mt = int(msg["t"])
-            if mt > self.t:
-                self.pending.setdefault(mt, []).append((msg, recv_ns))
-            elif mt < self.t or not self.open:
-                self.late += 1
-                self.late_total += 1
-            else:
+            if self.inbox.put(kind, int(msg["t"]), (msg, recv_ns)) == CURRENT:  # (later: held; closed: late)
                 self._take(msg, recv_ns)
                 if self.expected <= self.got:
                     self.complete.set()
@@ -283,8 +280,9 @@ class _Intents:
 
     def close(self):
         with self.lock:
-            self.open = False
-            late, self.late = self.late, 0
+            self.inbox.close()
+            late = self.inbox.late_total - self._late_closed
+            self._late_closed += late
             return (self.got, self.actions, self.connected, self.intent_ns, self.compute, self.dl_missed,
                     self.ul_missed, late)
 
