@@ -17,7 +17,7 @@ import numpy as np
 
 from services.bus.keys import edge_partition
 from services.bus import schemas
-from services.bus.inbox import CURRENT, POLL_S, StepInbox
+from services.bus.inbox import CURRENT, LATE, POLL_S, StepInbox
 from services.bus.node import Node
 from services.bus.schemas import Kind
 from services.bus.timing import StepTiming, sleep_until
@@ -97,6 +97,8 @@ class WorldLoop:
             if self.quit_requested:
                 break
             self._apply(t, t0, complete, published_ns)
+        if not self.quit_requested:
+            self._await_stragglers()
         return self._finish()
 
     # ------------------------------------------------------------------ stages
@@ -155,6 +157,14 @@ class WorldLoop:
         intents.inbox.wait_until(self.timing.deadline_ns(t0, "intent"),
                                  lambda: intents.complete.is_set() or self.quit_requested, wait)
         return intents.complete.is_set()
+
+    def _await_stragglers(self) -> None:
+        """After the last step: wait (at most :data:`STRAGGLER_WAIT_S`) for the intents of that
+        step still out, so each is counted late, as it would be in any other step, instead of
+        arriving after the summary and reading as a message the bus lost."""
+        intents = self.intents
+        deadline = time.time_ns() + int(STRAGGLER_WAIT_S * 1e9)
+        intents.inbox.wait_until(deadline, lambda: intents.settled(self._live_edges()), intents.heard.wait)
 
     def _apply(self, t: int, t0: int, complete: bool, published_ns: int) -> None:
         env, parts = self.env, self.parts
@@ -216,6 +226,9 @@ def _quit_requested(node: Node) -> bool:
             return True
 
 
+STRAGGLER_WAIT_S = 1.0
+
+
 class _Intents:
     """Collects one step's intents on zenoh's callback thread; ``complete`` is set once every
     expected edge has answered, so the world's main thread wakes once per step, not once per
@@ -225,6 +238,7 @@ class _Intents:
         self.n = num_agents
         self.lock = threading.Lock()
         self.complete = threading.Event()
+        self.heard = threading.Event()  # a late intent of the last closed step came
         self.inbox = StepInbox()
         self.on_time_total = 0
         self._late_closed = 0  # late arrivals up to the last close (the rest are charged to the step being closed)
@@ -238,6 +252,7 @@ class _Intents:
         self.actions = np.zeros(self.n, np.int64)
         self.connected = np.zeros(self.n, bool)
         self.got: set[int] = set()
+        self.late_from: set[int] = set()  # edges whose intent for this step came after it closed
         self.expected: set[int] = set()
         self.intent_ns: list[int] = []
         self.compute = 0.0
@@ -264,10 +279,21 @@ class _Intents:
         if kind != Kind.INTENT:
             return
         with self.lock:
-            if self.inbox.put(kind, int(msg["t"]), (msg, recv_ns)) == CURRENT:  # (later: held; closed: late)
+            t = int(msg["t"])
+            where = self.inbox.put(kind, t, (msg, recv_ns))  # (a later step's: held; a closed one's: late)
+            if where == CURRENT:
                 self._take(msg, recv_ns)
                 if self.expected <= self.got:
                     self.complete.set()
+            elif where == LATE and t == self.inbox.step:
+                self.late_from.add(int(msg["edge"]))
+                self.heard.set()
+
+    def settled(self, live: set[int]) -> bool:
+        """Whether every live edge's intent for the last step begun came (on time or late)."""
+        with self.lock:
+            self.heard.clear()
+            return live <= self.got | self.late_from
 
     def _take(self, msg: dict, recv_ns: int) -> None:
         self.got.add(int(msg["edge"]))
