@@ -81,6 +81,7 @@ class ChannelLoop:
         self.stats.update(self.core.link_totals())
         self.stats["bad_messages"] = self.node.bad_messages
         self.stats["late_messages"] = self.inbox.late_total
+        self.stats["unused_messages"] = dict(self.inbox.unused)  # e.g. UL batches after their UL window
         return self.stats
 
     def _pump(self, timeout: float) -> None:

@@ -86,7 +86,7 @@ class EdgeLoop:
         self.quit = False
         self.steps_limit: int | None = None
         self.stats = {"steps": 0, "ul_sent": 0, "dl_applied": 0, "dl_late": 0, "dl_missing": 0, "compute_s": [],
-                      "dl_latency_s": [], "obs_latency_s": [], "late_messages": 0,
+                      "dl_latency_s": [], "obs_latency_s": [], "late_messages": 0, "ul_after_deadline": 0,
                       "handler_cpu_s": 0.0}
         if self.d2d:
             self.stats.update({"d2d_sent": 0, "d2d_heard": 0, "d2d_needed": 0, "d2d_missing": 0, "d2d_late": 0,
@@ -202,6 +202,14 @@ class EdgeLoop:
         return not missing
 
     def _send_ul(self, st: _Step) -> None:
+        ul_deadline = self.timing.deadline_ns(st.t0, "ul")
+        if ul_deadline is not None and time.time_ns() > ul_deadline:
+            # Past the UL deadline (a loaded edge got to its grants late): the UL could never reach
+            # the channel in time and no DL will answer it, so act locally now, as the time keeper
+            # would have, instead of sending it and waiting on till the DL deadline.
+            self.stats["ul_after_deadline"] += 1
+            self._finish(st, st.local)
+            return
         heard: dict[int, np.ndarray] = {}
         if st.hidden is not None:
             for ids, hidden in st.heard.values():

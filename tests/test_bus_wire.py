@@ -207,3 +207,23 @@ def test_a_raising_handler_is_counted_and_the_subscriber_lives_on():
         sub_session.close()
         pub_session.close()
         router.close()
+
+
+def test_grants_taken_after_the_ul_deadline_send_no_ul_and_close_the_step_locally(world):
+    """A loaded edge that gets to its grants only after the UL deadline (its observations came
+    late, the grants waited for them) acts locally at once, as its time keeper would have: a UL
+    sent then could never reach the channel in time, and waiting on for its DL would push the
+    intent towards the world's deadline."""
+    node, loop = _edge(world, has_cloud=True, tpkt=0.05)
+    t0 = time.time_ns() - int(0.02e9)  # 20 ms into a 50 ms step: the UL deadline (15 ms) has passed
+    loop.on_message("grants", {"k": "grants", "t": 0, "ul_ids": np.array([1]), "ul_rbs": np.array([1])}, t0)
+    loop.on_message("obs", _obs(world, 0, t0), time.time_ns())
+    assert [k for k, f in node.sent] == ["intent"]
+    intent = node.sent[0][1]
+    assert intent["t"] == 0 and list(intent["dl_ok"]) == [] and intent["dl_late"] == 0
+    assert loop.stats["ul_sent"] == 0 and loop.stats["ul_after_deadline"] == 1 and loop.stats["dl_missing"] == 0
+    # The same grants before the deadline go out as a UL.
+    t1 = time.time_ns()
+    loop.on_message("grants", {"k": "grants", "t": 1, "ul_ids": np.array([1]), "ul_rbs": np.array([1])}, t1)
+    loop.on_message("obs", _obs(world, 1, t1), t1)
+    assert [k for k, f in node.sent] == ["intent", "ulb"]

@@ -74,7 +74,8 @@ def test_beginning_a_step_purges_every_earlier_step_uncounted():
         box.put(Kind.DLTX, t, f"d{t}")
     box.begin(3)
     assert box.held() == {(Kind.ULB, 3): 1, (Kind.DLTX, 3): 1}
-    assert box.late_total == 0  # purged messages were on time; their step just never needed them
+    assert box.late_total == 0  # purged messages were on time; their step just never took them
+    assert box.unused == {Kind.ULB: 2, Kind.DLTX: 2}
     assert box.step == 3 and box.open and not box.newer(3) and box.newer(4)
 
 

@@ -38,6 +38,7 @@ class StepInbox:
         self.step = -1  # the last step begun
         self.open = False  # whether it is still open
         self.late: dict[str, int] = {}  # kind -> messages dropped for a closed step
+        self.unused: dict[str, int] = {}  # kind -> messages held for a step that passed without taking them
         self._held: dict[tuple[str, int], list] = {}
 
     # ------------------------------------------------------------ steps
@@ -46,11 +47,11 @@ class StepInbox:
         return t > self.step
 
     def begin(self, t: int) -> None:
-        """Open step ``t``: every message held for an earlier step is dropped (never counted: it
-        was on time, its step ended without needing it)."""
+        """Open step ``t``: every message held for an earlier step is dropped (not late: it came
+        in time for the inbox, but its step ended without taking it; counted in ``unused``)."""
         self.step, self.open = t, True
         for key in [key for key in self._held if key[1] < t]:
-            del self._held[key]
+            self.unused[key[0]] = self.unused.get(key[0], 0) + len(self._held.pop(key))
 
     def close(self) -> None:
         """End the open step: later messages for it are late."""
