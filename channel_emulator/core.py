@@ -106,6 +106,27 @@ class ChannelCore:
                          "ul_lost_deadline": sorted(self._ul_fail_deadline)}
         return delivered, answer
 
+    def uplink_late(self, packets: dict[int, bytes]) -> int:
+        """UL packets of this step that reached the channel only after :meth:`uplink` (its UL
+        window had closed): attempts lost to the deadline. Called before :meth:`downlink`, which
+        makes the step's exchange counts. The FBL draws are not touched (a fixed number per
+        step). Returns how many were counted (granted agents not already counted)."""
+        granted = set(self.ul_ids.tolist())
+        s = self._step["ul"]
+        n = 0
+        for i, b in packets.items():
+            if i not in granted or i in self._ul_attempts:
+                continue
+            s["attempted"] += 1
+            s["lost_deadline"] += 1
+            self._bits["ul"] += 8 * len(b)
+            self._ul_attempts.add(i)
+            self._ul_fail_deadline.add(i)
+            n += 1
+        if n:
+            self._rec_out["ul_lost_deadline"] = sorted(self._ul_fail_deadline)
+        return n
+
     def downlink(self, t: int, packets: dict[int, bytes] | None, late: set[int] | None = None,
                  scores=None) -> dict[int, bytes]:
         """``packets`` None: the cloud's DL batch never arrived in time (every DL lost to the deadline).

@@ -65,6 +65,7 @@ class ChannelLoop:
         node.announce("channel")
         # (msg, recv_ns) by kind and step; the open step's messages are held too: each stage takes its own
         self.inbox = StepInbox(hold_current=True)
+        self._ul_late = False  # whether the step's ULs included a late one (counted in ul_late_steps)
         self.stats = {"steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0,
                       "cloud_late_steps": 0, "grants_late_steps": 0, "late_steps": [],
                       "exchanges": {"attempted": 0, "delivered": 0, "lost_fbl": 0, "lost_deadline": 0}}
@@ -128,25 +129,44 @@ class ChannelLoop:
         def every_live_edge_sent() -> bool:
             nonlocal last_arrival
             for msg, recv_ns in self.inbox.take_all(Kind.ULB, t):
-                e = int(msg["edge"])
-                got.add(e)
-                self.stats["ul_latency_s"].append((recv_ns - int(msg.get("sent_ns", recv_ns))) / 1e9)
+                got.add(int(msg["edge"]))
                 arrive = recv_ns + int(self.timing.air_s * 1e9)
                 last_arrival = max(last_arrival, arrive)
-                for a, b in msg["packets"].items():
-                    a = int(a)
-                    if 0 <= a < self.cfg.agents and self.edge_of[a] == e:
-                        packets[a] = b
-                        if ul_deadline is not None and arrive > ul_deadline:
-                            late.add(a)
+                batch = self._ul_batch(msg, recv_ns)
+                packets.update(batch)
+                if ul_deadline is not None and arrive > ul_deadline:
+                    late.update(batch)
             return {k for k in want if f"edge/{k}" in self.node.alive()} <= got
 
         self.inbox.wait_until(ul_deadline, every_live_edge_sent, self._pump)
         if not self.timing.lockstep and last_arrival:
             sleep_until(min(last_arrival, ul_deadline))
+        self._ul_late = bool(late)
         if late:
             self.stats["ul_late_steps"] += 1
         return self.core.uplink(t, packets, late)
+
+    def _ul_batch(self, msg: dict, recv_ns: int) -> dict[int, bytes]:
+        """A UL batch's packets from agents its edge hosts (its latency recorded)."""
+        e = int(msg["edge"])
+        self.stats["ul_latency_s"].append((recv_ns - int(msg.get("sent_ns", recv_ns))) / 1e9)
+        out = {}
+        for a, b in msg["packets"].items():
+            a = int(a)
+            if 0 <= a < self.cfg.agents and self.edge_of[a] == e:
+                out[a] = b
+        return out
+
+    def _ul_after_window(self, t: int) -> None:
+        """UL batches of step t that came after the UL window closed (so after the UL deadline):
+        their packets are attempts lost to the deadline, like a late packet inside the window,
+        not packets that were never sent."""
+        late: dict[int, bytes] = {}
+        for msg, recv_ns in self.inbox.take_all(Kind.ULB, t):
+            late.update(self._ul_batch(msg, recv_ns))
+        if late and self.core.uplink_late(late) and not self._ul_late:
+            self._ul_late = True
+            self.stats["ul_late_steps"] += 1
 
     def _cloud(self, t: int, t0: int, delivered: dict, answer):
         """Delivered UL to the cloud; its DL batch (and DL scores, when it allocates) if it comes
@@ -177,6 +197,7 @@ class ChannelLoop:
 
     def _downlink(self, t: int, want: set[int], dl_packets: dict | None, scores=None) -> None:
         """DL FBL draws, one DL batch per granted edge, the step's counts and record."""
+        self._ul_after_window(t)
         out = self.core.downlink(t, dl_packets, scores=scores)
         if not self.timing.lockstep:
             time.sleep(self.timing.air_s)
