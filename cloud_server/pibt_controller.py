@@ -16,7 +16,6 @@ import time
 
 import numpy as np
 
-from services.mapf.conflicts import believed_unique, shortest_moves
 from services.mapf.controller import CloudView, one_hot_logits
 from services.mapf.grid import Grid
 from services.mapf.heuristics import DistanceCache
@@ -37,27 +36,14 @@ class PibtController:
         self.grid = grid
         self.n = int(num_agents)
         self.core = Pibt(grid, self.n, cache, seed, self.avoid_occupied, self.priority, self.samples)
-        self._nbr = self.core.nbr
         self.plan_s: list[float] = []  # whole plan() call per step, distance tables included
         self.tables_step_s: list[float] = []  # of which building distance rows for new goals
 
     def plan(self, view: CloudView) -> np.ndarray:
         t0 = time.perf_counter()
         tab0 = self.core.tables_s
-        pos = np.asarray(view.positions, np.int64)
-        goals = np.asarray(view.goals, np.int64)
         core = self.core
-        known = believed_unique(pos, view.last_seen)
-        pos = np.where(known, pos, -1)
-        planned = np.asarray(view.answer, bool) & known
-        fixed = np.full(self.n, -1, np.int64)
-        others = np.flatnonzero(known & ~planned)
-        core.refresh(goals, int(view.t))
-        if len(others):
-            occupied = np.zeros(self.grid.size, bool)
-            occupied[pos[known]] = True
-            a = shortest_moves(self._nbr, core.dist[others], pos[others], occupied)
-            fixed[others] = self._nbr[pos[others], a]
+        pos, goals, planned, fixed = core.view_inputs(view)
         nxt = core.step(pos, goals, planned, fixed, int(view.t))
         actions = np.zeros(self.n, np.int64)
         pl = np.flatnonzero(planned)

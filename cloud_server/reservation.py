@@ -13,24 +13,15 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from services.mapf.conflicts import believed_unique, shortest_moves
 from services.mapf.controller import CloudView, one_hot_logits
 from services.mapf.grid import Grid
 from services.mapf.heuristics import DistanceCache
-from services.mapf.pibt import Pibt
+from services.mapf.pibt import Pibt, close_tables, open_tables
 
 
 @nb.njit(cache=True, nogil=True)
 def reserve_step(nbr, dist, pos, order, fixed_next, occ_now, reserved, q_to):
-    n = pos.shape[0]
-    for i in range(n):
-        q_to[i] = -1
-        if pos[i] >= 0:
-            occ_now[pos[i]] = i
-    for i in range(n):
-        if pos[i] >= 0 and fixed_next[i] >= 0:
-            q_to[i] = fixed_next[i]
-            reserved[fixed_next[i]] = i
+    open_tables(pos, fixed_next, occ_now, reserved, q_to)
     for k in range(order.shape[0]):
         i = order[k]
         p = pos[i]
@@ -51,11 +42,7 @@ def reserve_step(nbr, dist, pos, order, fixed_next, occ_now, reserved, q_to):
                 best = c
         q_to[i] = best
         reserved[best] = i
-    for i in range(n):
-        if pos[i] >= 0:
-            occ_now[pos[i]] = -1
-        if q_to[i] >= 0:
-            reserved[q_to[i]] = -1
+    close_tables(pos, q_to, occ_now, reserved)
 
 
 class ReservationPlanner:
@@ -75,19 +62,7 @@ class ReservationPlanner:
 
     def plan(self, view: CloudView) -> np.ndarray:
         core = self.core
-        pos = np.asarray(view.positions, np.int64)
-        goals = np.asarray(view.goals, np.int64)
-        known = believed_unique(pos, view.last_seen)
-        pos = np.where(known, pos, -1)
-        planned = np.asarray(view.answer, bool) & known
-        core.refresh(goals, int(view.t))
-        fixed = np.full(self.n, -1, np.int64)
-        others = np.flatnonzero(known & ~planned)
-        if len(others):
-            occupied = np.zeros(self.grid.size, bool)
-            occupied[pos[known]] = True
-            a = shortest_moves(core.nbr, core.dist[others], pos[others], occupied)
-            fixed[others] = core.nbr[pos[others], a]
+        pos, _, planned, fixed = core.view_inputs(view)
         pl = np.flatnonzero(planned)
         order = core.order(pl, int(view.t), pos)
         reserve_step(core.nbr, core.dist, pos, order, fixed, self._occ, self._res, self._q)

@@ -25,6 +25,36 @@ import numba as nb
 import numpy as np
 
 from . import rng as streams
+from .conflicts import believed_unique, shortest_moves
+from .controller import CloudView
+
+
+# The one-step reservation tables PIBT and reserve-astar (cloud_server/reservation.py) share. Numba's
+# cache keys a compiled function on its own file only: after editing these two, touch
+# cloud_server/reservation.py too (or clear its __pycache__), or reserve_step keeps the old code.
+@nb.njit(cache=True, nogil=True)
+def open_tables(pos, fixed_next, occ_now, occ_next, q_to):
+    """Start a step: q_to all -1, occ_now[cell] = the agent standing there, and the announced next
+    cells of the agents not planned (moving obstacles) reserved first, in q_to and occ_next."""
+    n = pos.shape[0]
+    for i in range(n):
+        q_to[i] = -1
+        if pos[i] >= 0:
+            occ_now[pos[i]] = i
+    for i in range(n):
+        if pos[i] >= 0 and fixed_next[i] >= 0:
+            q_to[i] = fixed_next[i]
+            occ_next[fixed_next[i]] = i
+
+
+@nb.njit(cache=True, nogil=True)
+def close_tables(pos, q_to, occ_now, occ_next):
+    """End a step: the scratch tables back to all -1 (only the cells the step wrote)."""
+    for i in range(pos.shape[0]):
+        if pos[i] >= 0:
+            occ_now[pos[i]] = -1
+        if q_to[i] >= 0:
+            occ_next[q_to[i]] = -1
 
 
 @nb.njit(cache=True, nogil=True)
@@ -40,14 +70,7 @@ def pibt_step(nbr, dist, pos, order, fixed_next, tie, avoid_occupied, occ_now, o
     planned nor fixed).
     """
     n = pos.shape[0]
-    for i in range(n):
-        q_to[i] = -1
-        if pos[i] >= 0:
-            occ_now[pos[i]] = i
-    for i in range(n):
-        if pos[i] >= 0 and fixed_next[i] >= 0:
-            q_to[i] = fixed_next[i]
-            occ_next[fixed_next[i]] = i
+    open_tables(pos, fixed_next, occ_now, occ_next, q_to)
     m = order.shape[0]
     st_agent = np.empty(n, np.int64)
     st_ci = np.empty(n, np.int64)
@@ -109,11 +132,7 @@ def pibt_step(nbr, dist, pos, order, fixed_next, tie, avoid_occupied, occ_now, o
             depth -= 1
             returning = True
             result = False
-    for i in range(n):
-        if pos[i] >= 0:
-            occ_now[pos[i]] = -1
-        if q_to[i] >= 0:
-            occ_next[q_to[i]] = -1
+    close_tables(pos, q_to, occ_now, occ_next)
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -221,6 +240,29 @@ class Pibt:
     def order(self, agents: np.ndarray, t: int, pos: np.ndarray | None = None) -> np.ndarray:
         """The given agents, highest priority first."""
         return agents[np.argsort(-self.priorities(t, pos)[agents], kind="stable")]
+
+    def view_inputs(self, view: CloudView) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The cloud controllers' step prologue (``pibt`` and ``reserve-astar``): (pos, goals, planned,
+        fixed_next) from the cloud's view, distance rows refreshed for step ``view.t``.
+
+        pos keeps only the agents believed in a cell of their own (-1 for the rest, who are ignored);
+        planned: those of them the cloud can answer; the other known agents run their local A*, so
+        their next cell is predicted with its shortest-path rule and announced (``fixed_next``).
+        """
+        pos = np.asarray(view.positions, np.int64)
+        goals = np.asarray(view.goals, np.int64)
+        known = believed_unique(pos, view.last_seen)
+        pos = np.where(known, pos, -1)
+        planned = np.asarray(view.answer, bool) & known
+        fixed = np.full(self.n, -1, np.int64)
+        others = np.flatnonzero(known & ~planned)
+        self.refresh(goals, int(view.t))
+        if len(others):
+            occupied = np.zeros(self.grid.size, bool)
+            occupied[pos[known]] = True
+            a = shortest_moves(self.nbr, self.dist[others], pos[others], occupied)
+            fixed[others] = self.nbr[pos[others], a]
+        return pos, goals, planned, fixed
 
     def step(self, pos: np.ndarray, goals: np.ndarray, planned: np.ndarray, fixed_next: np.ndarray | None = None,
              t: int = 0) -> np.ndarray:
