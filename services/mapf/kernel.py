@@ -7,7 +7,8 @@ resolved to a fixed point: followers move when their leader moves, rotation cycl
 length >= 3 move) -> position update.
 
 All randomness arrives as arrays of uniforms drawn by the caller in a fixed amount per step,
-so a seed fixes the whole trajectory whatever the outcomes.
+so a seed fixes the whole trajectory whatever the outcomes. ``services/mapf/kernel_reference.py``
+applies the same rules one by one in plain Python; tests/test_planner_reference.py holds the two equal.
 """
 from __future__ import annotations
 

@@ -12,7 +12,9 @@ already reserved for the next step is skipped, and so is the cell of an agent th
 reserved ``i``'s cell (that would be a swap). If the chosen cell holds an agent ``j`` that has not
 moved yet, ``j`` inherits ``i``'s priority and must move away first (recursively); if it cannot,
 ``i`` backtracks to its next candidate. An agent with no candidate left stays. The recursion is
-an explicit stack, so no Python runs per agent.
+an explicit stack, so no Python runs per agent; ``services/mapf/pibt_reference.py`` is the same
+algorithm as the paper's recursive pseudo-code in plain Python, and tests/test_planner_reference.py
+holds the two equal.
 
 The result never has two planned agents in one cell, nor two agents trading cells. Agents that
 are not planned here but whose next cell is announced (``fixed_next``) are moving obstacles:
