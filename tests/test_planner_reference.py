@@ -165,15 +165,20 @@ def test_pibt_best_of_equals_the_reference(seed, coarse, flat, samples):
 
 @settings(max_examples=60, deadline=None, derandomize=True)
 @given(seed=SEED, priority=st.sampled_from(["aging-distance", "elapsed"]), samples=st.sampled_from([1, 3]),
-       avoid=st.booleans())
-def test_lifelong_pibt_equals_the_reference(seed, priority, samples, avoid):
+       avoid=st.booleans(), equal_offsets=st.booleans())
+def test_lifelong_pibt_equals_the_reference(seed, priority, samples, avoid, equal_offsets):
     """Several steps of the planner objects: the priority order (goal ages, offsets, remaining
-    distance) and the generator's draws agree too, not only one step."""
+    distance) and the generator's draws agree too, not only one step. ``equal_offsets``: the
+    per-agent offsets replaced by a few values, so that equal priorities (kept in id order) occur."""
     rng, grid, pos = _instance(seed, 3, 9)
     n, free = len(pos), grid.free_cells
     cache = DistanceCache(grid)
     core = Pibt(grid, n, cache, seed, avoid, priority, samples)
     ref = pibt_reference.PibtReference(grid, n, cache, seed, avoid, priority, samples)
+    assert ref.offset == core.offset.tolist()
+    if equal_offsets:
+        core.offset[:] = rng.integers(0, 2, n) / 2.0
+        ref.offset = core.offset.tolist()
     goals = rng.choice(free, n).astype(np.int64)
     for t in range(5):
         cur = np.where(rng.random(n) < 0.1, -1, pos).astype(np.int64)
