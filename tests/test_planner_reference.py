@@ -118,7 +118,8 @@ def test_kernel_step_equals_the_reference(seed, eps, coarse, rings):
 def _pibt_inputs(seed, flat, min_side=1):
     """Random PIBT step inputs: positions (some unknown), distance rows (BFS to random goals, or
     ``flat``: random small integers, many equal), an order over a random subset (unknown agents
-    included: skipped), announced next cells for some of the others (and a few of the planned)."""
+    included: skipped), announced next cells for some of the others (and a few of the planned and
+    of the unknown)."""
     rng, grid, pos = _instance(seed, min_side)
     n = len(pos)
     pos = np.where(rng.random(n) < 0.1, -1, pos).astype(np.int64)
@@ -134,6 +135,8 @@ def _pibt_inputs(seed, flat, min_side=1):
         if pos[i] >= 0 and (not planned[i] or rng.random() < 0.05) and rng.random() < 0.7:
             nb = grid.neighbors[pos[i]]
             fixed[i] = rng.choice(nb[nb >= 0])
+        elif pos[i] < 0 and rng.random() < 0.3:  # announced but unknown: ignored by both
+            fixed[i] = rng.choice(grid.free_cells)
     return rng, grid, pos, dist, order, fixed
 
 
