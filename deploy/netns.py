@@ -498,7 +498,7 @@ def bench_mesh(cfg, edge_namespaces: int = 4, delay_ms: float = 0.0, tls: bool =
                run_dir: str | Path | None = None) -> dict:
     """The same service-mode run twice, one router then the mesh, on the same topology size:
     step latency p50/p99 and the share of steps that met every deadline, for each."""
-    from services.cli.bench_service import _on_time
+    from services.experiments.service_bench import on_time
 
     out: dict = {"agents": cfg.agents, "edge_processes": cfg.edge_processes, "edge_hosts": edge_namespaces,
                  "steps": cfg.steps, "tpkt_s": cfg.tpkt, "controller": cfg.controller, "delay_ms": delay_ms,
@@ -508,7 +508,7 @@ def bench_mesh(cfg, edge_namespaces: int = 4, delay_ms: float = 0.0, tls: bool =
         load0 = os.getloadavg()[0]
         s = run_across_namespaces(cfg, delay_ms=delay_ms, tls=tls, edge_namespaces=edge_namespaces, mesh=mesh,
                                   run_dir=base / name if base else None)
-        out[name] = {"step_ms": s["latency"]["step"], "steps_on_time": _on_time(s),
+        out[name] = {"step_ms": s["latency"]["step"], "steps_on_time": on_time(s),
                      "deadline_misses": s["deadline_misses"],
                      "missing_intents": s["deadline_breakdown"]["missing_intents"],
                      "clock_slips": s["deadline_breakdown"]["clock_slips"],
@@ -531,7 +531,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     from services.runner.config import RunConfig
-    from services.cli.run import add_run_flags, config_from_args
+    from services.runner.flags import add_run_flags, config_from_args
 
     p = argparse.ArgumentParser(prog="python -m deploy.netns", description="CDC-MAPF across network namespaces")
     sub = p.add_subparsers(dest="cmd", required=True)

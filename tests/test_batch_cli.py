@@ -172,7 +172,7 @@ def test_bench_sim_json_rows():
 
 
 def test_bench_sim_table_and_selection():
-    from services.cli.bench_sim import DEFAULT_CONFIGS, select_configs
+    from services.experiments.sim_bench import DEFAULT_CONFIGS, select_configs
 
     assert select_configs(None, None) == DEFAULT_CONFIGS
     assert select_configs("random-32-32-20", None) == DEFAULT_CONFIGS[:4]
@@ -195,7 +195,7 @@ def test_bench_sim_bad_input(args, field):
 
 def test_batch_memory_on_den312d(maps_dir):
     """The memory target: a batch run with N=256 on den312d stays under 300 MB RSS."""
-    from services.cli.bench_sim import measure_memory
+    from services.experiments.sim_bench import measure_memory
 
     row = measure_memory(str(maps_dir), seed=0)
     assert row["what"] == "memory" and row["map"] == "den312d" and row["agents"] == 256

@@ -1,15 +1,13 @@
 """``cdc radio link`` / ``cdc radio map`` and the radio benchmark."""
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import pytest
 
-import services.cli
 from services.cli import main
-from services.cli.bench_radio import add_bench_radio, bench_field, bench_schedulers
+from services.experiments.radio_bench import bench_field, bench_schedulers
 from services.mapf.maps import resolve_map
 from services.radio.fbl import db_to_linear, fbl_loss
 from services.radio.messages import ul_bits
@@ -17,13 +15,6 @@ from services.radio.messages import ul_bits
 SHARED_MAPS = Path(__file__).resolve().parents[2] / "shared" / "maps"
 KEYS = {"distance_m", "los", "f0_ghz", "path_loss_db", "snr_db", "capacity", "dispersion", "channel_uses", "bits",
         "rate", "p_loss", "p_success"}
-
-
-@pytest.fixture(autouse=True)
-def _radio_group_only(monkeypatch):
-    # the real `cdc` entry point, with only the radio group registered (other groups are tested
-    # on their own and must not break these tests)
-    monkeypatch.setattr(services.cli, "GROUPS", ["services.cli.radio"])
 
 
 def cli_json(capsys, *argv):
@@ -101,7 +92,7 @@ def test_bench_radio_smoke(capsys):
     assert all(r["median_ms"] > 0 and r["p99_ms"] >= r["median_ms"] for r in rows)
     f = bench_field(g, builds=2)
     assert f["bench"] == "snr_field" and f["median_ms"] > 0 and f["target_ms"] == 500  # the target is the bench's
-    p = argparse.ArgumentParser()
-    add_bench_radio(p.add_subparsers())
-    a = p.parse_args(["radio", "--json", "--steps", "3"])
+    from services.cli import build_parser
+
+    a = build_parser().parse_args(["bench", "radio", "--json", "--steps", "3"])
     assert a.json and a.steps == 3 and callable(a.func)
