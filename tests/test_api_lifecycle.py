@@ -2,12 +2,11 @@
 real SQLite file; the life cycle of an experiment and of a sweep, the live stream, the CLI."""
 from __future__ import annotations
 
-import argparse
 import io
 import json
 import sqlite3
 import time
-from contextlib import redirect_stdout
+from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
 import httpx
@@ -266,16 +265,24 @@ def test_sweep_stop(server, client):
 
 
 def _cli(argv: list[str]) -> tuple[int, str]:
-    from services.cli import exp
+    rc, out, _ = _cdc(argv)
+    return rc, out
 
-    parser = argparse.ArgumentParser(prog="cdc")
-    sub = parser.add_subparsers(dest="command")
-    exp.register(sub)
-    args = parser.parse_args(argv)
-    out = io.StringIO()
-    with redirect_stdout(out):
-        rc = args.func(args)
-    return rc, out.getvalue()
+
+def _cdc(argv: list[str]) -> tuple[int, str, str]:
+    from services.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with redirect_stdout(out), redirect_stderr(err):
+        rc = main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def _cli_error(argv: list[str]) -> str:
+    """The one line a failing command prints (exit code 2)."""
+    rc, _, err = _cdc(argv)
+    assert rc == 2 and err.startswith("cdc: error: ") and err.count("\n") == 1, (rc, err)
+    return err
 
 
 def test_cli_parity(server, client):
@@ -290,17 +297,14 @@ def test_cli_parity(server, client):
     assert json.loads(out)["id"] == e["id"]
     rc, out = _cli(["exp", "metrics", *url, e["id"], "--json"])
     assert json.loads(out)["tnct"] == e["tnct"]
-    with pytest.raises(ValueError, match="already finished"):
-        _cli(["exp", "stop", *url, e["id"]])
-    with pytest.raises(ValueError, match="agents"):
-        _cli(["exp", "submit", *url, "--map", SMALL["map"], "--agents", "100000"])
+    assert "already finished" in _cli_error(["exp", "stop", *url, e["id"]])
+    assert "agents" in _cli_error(["exp", "submit", *url, "--map", SMALL["map"], "--agents", "100000"])
     out_path = Path(server.data_dir).parent / "cli.mcap"
     rc, out = _cli(["exp", "recording", *url, e["id"], "-o", str(out_path)])
     assert rc == 0 and out_path.stat().st_size > 0
     rc, out = _cli(["exp", "delete", *url, e["id"]])
     assert rc == 0
-    with pytest.raises(ValueError, match="no experiment"):
-        _cli(["exp", "show", *url, e["id"]])
+    assert "no experiment" in _cli_error(["exp", "show", *url, e["id"]])
     rc, out = _cli(["sweep", "submit", *url, "--map", SMALL["map"], "--agents", "4", "--steps", "5",
                     "--grid", "seed=0,1", "--grid", "rch=0.5,1", "--wait", "--json"])
     s = json.loads(out)

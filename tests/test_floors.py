@@ -36,3 +36,14 @@ def test_every_services_package_is_on_a_floor():
 def test_edge_contract_names_the_heavy_imports():
     forbidden = next(c for c in _contracts() if c["id"] == "edge-numpy-only")["forbidden_modules"]
     assert {"torch", "numba", "scipy"} <= set(forbidden)
+
+
+def test_nothing_outside_the_cli_imports_it():
+    """The CLI is argument parsing and printing on top of the library: the contract protects it, and
+    deploy/ (outside the linted packages) calls the library too."""
+    cli = next(c for c in _contracts() if c["id"] == "cli-on-top")
+    assert cli["type"] == "protected"
+    assert cli["protected_modules"] == cli["allowed_importers"] == ["services.cli"]
+    for path in (ROOT / "deploy").glob("*.py"):
+        text = path.read_text()
+        assert "from services.cli" not in text and "import services.cli" not in text, path

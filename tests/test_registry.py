@@ -36,10 +36,18 @@ def test_every_command_group_registers():
     assert {"run", "serve", "world", "edge", "channel", "cloud", "launch", "bench"} <= names
 
 
-def test_a_missing_command_module_fails_loudly(monkeypatch):
-    monkeypatch.setattr(cli, "GROUPS", [*cli.GROUPS, "services.cli.no_such_group"])
-    with pytest.raises(ModuleNotFoundError):
-        cli.build_parser()
+def test_every_command_module_is_in_the_one_table():
+    """Every module of services/cli/ is a command group of the table in services/cli/commands.py or a
+    bench family of services/cli/bench.py: none is left out of the CLI silently."""
+    from pathlib import Path
+
+    from services.cli import bench, commands
+
+    listed = {g.__name__.rsplit(".", 1)[1] for g in commands.GROUPS}
+    listed |= {f.__module__.rsplit(".", 1)[1] for f in bench.FAMILIES}
+    here = {p.stem for p in Path(cli.__file__).parent.glob("*.py")} - {"__init__", "__main__", "commands"}
+    assert here == listed
+    assert all(callable(g.register) for g in commands.GROUPS)
 
 
 def test_every_bench_family_registers():

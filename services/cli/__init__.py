@@ -1,26 +1,11 @@
-"""The ``cdc`` command line. Each command group lives in its own module exposing
-``register(subparsers)``; errors a user can cause raise :class:`UsageError` (or a
+"""The ``cdc`` command line: argument parsing and printing only (the work is in the library
+packages). Each command group lives in its own module exposing ``register(subparsers)``, listed
+in :mod:`services.cli.commands`; errors a user can cause raise :class:`UsageError` (or a
 ``ValueError`` subclass such as ``MapError``) and end as one line on stderr with exit 2."""
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
-
-# Command-group modules, each with register(subparsers). Add new groups here.
-GROUPS = [
-    "services.cli.run",
-    "services.cli.bench",
-    "services.cli.radio",
-    "services.cli.expert",
-    "services.cli.serve",
-    "services.cli.exp",
-    "services.cli.service",
-    "services.cli.router",
-    "services.cli.recording",
-    "services.cli.train",
-    "services.cli.reproduce",
-]
 
 
 class UsageError(ValueError):
@@ -31,8 +16,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cdc", description="CDC-MAPF: network-timed lifelong MAPF emulator")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for mod in GROUPS:  # every group exists: a missing module is an error, never a silently absent command
-        importlib.import_module(mod).register(sub)
+    from services.cli.commands import GROUPS  # here, not at the top: `python -m services.cli.router` loads no group
+
+    for group in GROUPS:
+        group.register(sub)
     return parser
 
 

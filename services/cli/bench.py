@@ -1,27 +1,21 @@
 """``cdc bench ...``: benchmarks that measure real work and print tables (``--json`` for rows).
 
-Each benchmark family lives in its own module exposing ``add_bench_<name>(bench_subparsers)``.
+Each benchmark family lives in its own module exposing ``add_bench_<name>(bench_subparsers)``,
+listed in one explicit table here (the measurements are in :mod:`services.experiments`).
 """
 from __future__ import annotations
 
-import importlib
+from services.cli import (bench_api, bench_hybrid, bench_local, bench_planners, bench_pogema, bench_radio,
+                          bench_service, bench_sim, bench_sweep)
 
-FAMILIES = [
-    ("services.cli.bench_sim", "add_bench_sim"),
-    ("services.cli.bench_radio", "add_bench_radio"),
-    ("services.cli.bench_planners", "add_bench_planners"),
-    ("services.cli.bench_service", "add_bench_service"),
-    ("services.cli.bench_api", "add_bench_api"),
-    ("services.cli.bench_local", "add_bench_local"),
-    ("services.cli.bench_hybrid", "add_bench_hybrid"),
-    ("services.cli.bench_sweep", "add_bench_sweep"),
-    ("services.cli.bench_pogema", "add_bench_pogema"),
-]
+FAMILIES = (bench_sim.add_bench_sim, bench_radio.add_bench_radio, bench_planners.add_bench_planners,
+            bench_service.add_bench_service, bench_api.add_bench_api, bench_local.add_bench_local,
+            bench_hybrid.add_bench_hybrid, bench_sweep.add_bench_sweep, bench_pogema.add_bench_pogema)
 
 
 def register(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks (sim, radio, pibt, odrm, service, api, local, hybrid, sweep, pogema)")
     bsub = p.add_subparsers(dest="bench", metavar="BENCH")
     bsub.required = True
-    for mod, fn in FAMILIES:  # every family exists: a missing module or function is an error
-        getattr(importlib.import_module(mod), fn)(bsub)
+    for add_family in FAMILIES:
+        add_family(bsub)

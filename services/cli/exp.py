@@ -9,71 +9,10 @@ import argparse
 import json
 import os
 import sys
-import time
-import urllib.error
-import urllib.request
 
+from services.control_plane.client import ApiError, Client, load_sweep_file, parse_grid, submit_config
 from services.control_plane.settings import DEFAULT_PORT
-
-TERMINAL = ("completed", "failed", "stopped", "interrupted")
-
-
-class ApiError(ValueError):
-    """A 4xx/5xx answer; printed as one line, exit code 2."""
-
-
-class Client:
-    def __init__(self, url: str, token: str | None):
-        self.url = url.rstrip("/")
-        self.token = token
-
-    def call(self, method: str, path: str, body=None, raw: bool = False, timeout: float = 60.0):
-        data = None if body is None else json.dumps(body).encode()
-        req = urllib.request.Request(self.url + path, data=data, method=method)
-        if data is not None:
-            req.add_header("Content-Type", "application/json")
-        if self.token:
-            req.add_header("Authorization", f"Bearer {self.token}")
-        try:
-            with urllib.request.urlopen(req, timeout=timeout) as r:
-                payload = r.read()
-                if raw:
-                    return payload
-                return json.loads(payload) if payload else None
-        except urllib.error.HTTPError as e:
-            text = e.read().decode(errors="replace")
-            try:
-                detail = json.loads(text).get("detail", text)
-            except (json.JSONDecodeError, AttributeError):
-                detail = text or e.reason
-            raise ApiError(f"{detail} (HTTP {e.code})") from None
-        except urllib.error.URLError as e:
-            raise ApiError(f"cannot reach the control plane at {self.url} ({e.reason}); is `cdc serve` running?") \
-                from None
-
-    def stream(self, path: str):
-        """Yield (event, data) from a server-sent-events endpoint."""
-        req = urllib.request.Request(self.url + path, headers={"Accept": "text/event-stream"})
-        if self.token:  # the live stream needs the token like every other endpoint
-            req.add_header("Authorization", f"Bearer {self.token}")
-        try:
-            resp = urllib.request.urlopen(req, timeout=600)
-        except urllib.error.HTTPError as e:
-            raise ApiError(f"{e.reason} (HTTP {e.code})") from None
-        except urllib.error.URLError as e:
-            raise ApiError(f"cannot reach the control plane at {self.url} ({e.reason})") from None
-        event, data = "message", []
-        with resp:
-            for raw in resp:
-                line = raw.decode().rstrip("\n")
-                if not line:
-                    if data:
-                        yield event, json.loads("\n".join(data))
-                    event, data = "message", []
-                elif line.startswith("event:"):
-                    event = line[6:].strip()
-                elif line.startswith("data:"):
-                    data.append(line[5:].strip())
+from services.runner.flags import add_run_flags, config_from_args
 
 
 def _client(args) -> Client:
@@ -104,32 +43,28 @@ _HEADER = f"{'id':<15} {'status':<12} {'progress':>13} {'TNCT':>6}  {'map':<28} 
 
 
 def _run_config(args) -> dict:
-    from services.control_plane.models import SERVER_ONLY
-    from services.cli.run import config_from_args
-
     if args.maps_dir:
         raise ApiError("--maps-dir: the control plane has its own maps directory (cdc serve --maps-dir)")
     if args.record:
         raise ApiError("--record: the control plane records every run to <data-dir>/<id>/recording.mcap")
-    d = config_from_args(args).to_dict()
-    for k in SERVER_ONLY:
-        d.pop(k, None)
-    return d
+    return submit_config(config_from_args(args))
 
 
 def _wait_exp(cl: Client, eid: str, quiet: bool) -> dict:
     last = None
-    while True:
-        e = cl.call("GET", f"/experiments/{eid}")
-        if not quiet and sys.stderr.isatty() and (e["status"], e["progress"]["t"]) != last:
+    tty = not quiet and sys.stderr.isatty()
+
+    def on_poll(e: dict) -> None:
+        nonlocal last
+        if tty and (e["status"], e["progress"]["t"]) != last:
             last = (e["status"], e["progress"]["t"])
             print(f"\r{eid} {e['status']:<11} {e['progress']['t']}/{e['progress']['steps']}  TNCT {e['tnct']}",
                   end="", file=sys.stderr, flush=True)
-        if e["status"] in TERMINAL:
-            if not quiet and sys.stderr.isatty():
-                print(file=sys.stderr)
-            return e
-        time.sleep(0.5)
+
+    e = cl.wait_experiment(eid, on_poll)
+    if tty:
+        print(file=sys.stderr)
+    return e
 
 
 # -- cdc exp ----------------------------------------------------------------------------------------
@@ -207,21 +142,22 @@ def cmd_delete(args) -> int:
     return 0
 
 
-def cmd_recording(args) -> int:
-    data = _client(args).call("GET", f"/experiments/{args.id}/recording", raw=True, timeout=300)
-    out = args.output or f"{args.id}.mcap"
+def _download(args, path: str, suffix: str, timeout: float = 60.0) -> tuple[str, int]:
+    data = _client(args).call("GET", path, raw=True, timeout=timeout)
+    out = args.output or f"{args.id}{suffix}"
     with open(out, "wb") as f:
         f.write(data)
-    print(f"{out} ({len(data)} bytes)")
+    return out, len(data)
+
+
+def cmd_recording(args) -> int:
+    out, n = _download(args, f"/experiments/{args.id}/recording", ".mcap", timeout=300)
+    print(f"{out} ({n} bytes)")
     return 0
 
 
 def cmd_plot(args) -> int:
-    data = _client(args).call("GET", f"/experiments/{args.id}/plot.png", raw=True)
-    out = args.output or f"{args.id}.png"
-    with open(out, "wb") as f:
-        f.write(data)
-    print(out)
+    print(_download(args, f"/experiments/{args.id}/plot.png", ".png")[0])
     return 0
 
 
@@ -244,24 +180,6 @@ def cmd_watch(args) -> int:
 
 
 # -- cdc sweep --------------------------------------------------------------------------------------
-def _parse_grid(items: list[str]) -> dict:
-    grid: dict = {}
-    for item in items:
-        if "=" not in item:
-            raise ApiError(f"--grid: expected FIELD=V1,V2,..., got {item!r}")
-        k, v = item.split("=", 1)
-        k = k.strip().replace("-", "_")
-        vals = []
-        for s in v.split(","):
-            s = s.strip()
-            try:
-                vals.append(json.loads(s))
-            except json.JSONDecodeError:
-                vals.append(s)
-        grid[k] = vals
-    return grid
-
-
 def _sweep_line(s: dict) -> str:
     c = s["counts"]
     return f"{s['id']:<15} {s['status']:<12} {c.get('completed', 0):>4}/{s['n_experiments']:<4} {s.get('name') or ''}"
@@ -280,10 +198,9 @@ def _print_sweep(s: dict) -> None:
 
 def cmd_sweep_submit(args) -> int:
     if args.file:
-        with open(args.file) as f:
-            spec = json.load(f)
+        spec = load_sweep_file(args.file, check=False)
     else:
-        grid = _parse_grid(args.grid)
+        grid = parse_grid(args.grid)
         if not grid:
             raise ApiError("--grid: give at least one FIELD=V1,V2,... (or --file SPEC.json)")
         base = {k: v for k, v in _run_config(args).items() if k not in grid}
@@ -293,13 +210,15 @@ def cmd_sweep_submit(args) -> int:
     cl = _client(args)
     s = cl.call("POST", "/sweeps", spec)
     if args.wait:
-        while s["status"] in ("queued", "running"):
-            time.sleep(1.0)
-            s = cl.call("GET", f"/sweeps/{s['id']}")
-            if not args.json and sys.stderr.isatty():
+        tty = not args.json and sys.stderr.isatty()
+
+        def on_poll(s: dict) -> None:
+            if tty:
                 print(f"\r{s['id']} {s['status']:<10} {s['counts'].get('completed', 0)}/{s['n_experiments']}",
                       end="", file=sys.stderr, flush=True)
-        if not args.json and sys.stderr.isatty():
+
+        s = cl.wait_sweep(s, on_poll)
+        if tty:
             print(file=sys.stderr)
     if args.json:
         _print_json(s)
@@ -310,33 +229,29 @@ def cmd_sweep_submit(args) -> int:
     return 0 if not args.wait or s["status"] == "completed" else 1
 
 
-def cmd_sweep_run(args) -> int:
-    """Run a sweep here, without a server, on the process pool or on Ray (services/control_plane/sweep_run.py)."""
-    from services.control_plane.models import SERVER_ONLY
-    from services.control_plane.settings import Settings
-    from services.control_plane.sweep_run import run_sweep
-    from services.cli.run import config_from_args
-
-    grid = base = None
+def _sweep_inputs(args) -> tuple[dict | None, dict | None]:
+    """(grid, base) of ``cdc sweep run`` from --file or --grid and the run flags; (None, None) with --resume."""
     if args.resume is not None:
         if args.grid or args.file:
             raise ApiError("--resume: a resumed sweep keeps its grid; drop --grid / --file")
-    elif args.file:
-        with open(args.file) as f:
-            spec = json.load(f)
-        if not isinstance(spec, dict) or not isinstance(spec.get("grid"), dict):
-            raise ApiError(f"--file: {args.file}: expected {{\"grid\": {{...}}, \"base\": {{...}}}}")
-        grid, base = spec["grid"], spec.get("base") or {}
-    else:
-        grid = _parse_grid(args.grid)
-        if not grid:
-            raise ApiError("--grid: give at least one FIELD=V1,V2,... (or --file SPEC.json, or --resume ID)")
-        if args.record:
-            raise ApiError("--record: every cell is recorded to <data-dir>/<id>/recording.mcap")
-        d = config_from_args(args).to_dict()
-        for k in SERVER_ONLY:
-            d.pop(k, None)
-        base = {k: v for k, v in d.items() if k not in grid}
+        return None, None
+    if args.file:
+        spec = load_sweep_file(args.file)
+        return spec["grid"], spec.get("base") or {}
+    grid = parse_grid(args.grid)
+    if not grid:
+        raise ApiError("--grid: give at least one FIELD=V1,V2,... (or --file SPEC.json, or --resume ID)")
+    if args.record:
+        raise ApiError("--record: every cell is recorded to <data-dir>/<id>/recording.mcap")
+    return grid, {k: v for k, v in submit_config(config_from_args(args)).items() if k not in grid}
+
+
+def cmd_sweep_run(args) -> int:
+    """Run a sweep here, without a server, on the process pool or on Ray (services/control_plane/sweep_run.py)."""
+    from services.control_plane.settings import Settings
+    from services.control_plane.sweep_run import run_sweep
+
+    grid, base = _sweep_inputs(args)
     if args.workers is not None and args.workers < 1:
         raise ApiError(f"--workers: must be >= 1, got {args.workers}")
     settings = Settings(data_dir=args.data_dir, maps_dir=args.maps_dir, backend=args.backend,
@@ -402,17 +317,16 @@ def cmd_sweep_delete(args) -> int:
 
 
 def cmd_sweep_plot(args) -> int:
-    data = _client(args).call("GET", f"/sweeps/{args.id}/plot.png", raw=True)
-    out = args.output or f"{args.id}.png"
-    with open(out, "wb") as f:
-        f.write(data)
-    print(out)
+    print(_download(args, f"/sweeps/{args.id}/plot.png", ".png")[0])
     return 0
 
 
 def register(sub) -> None:
-    from services.cli.run import add_run_flags
+    _register_exp(sub)
+    _register_sweep(sub)
 
+
+def _register_exp(sub) -> None:
     exp = sub.add_parser("exp", help="experiments on a running control plane (cdc serve)")
     es = exp.add_subparsers(dest="exp_command", metavar="ACTION")
     es.required = True
@@ -454,26 +368,29 @@ def register(sub) -> None:
         _common(p)
         p.set_defaults(func=fn)
 
+
+def _grid_flags(p: argparse.ArgumentParser, example: str) -> None:
+    p.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...",
+                   help=f"a grid axis, {example} (repeatable)")
+    p.add_argument("--file", default=None, help="a JSON sweep spec {\"grid\": {...}, \"base\": {...}} instead")
+    p.add_argument("--name", default=None)
+
+
+def _register_sweep(sub) -> None:
     sw = sub.add_parser("sweep", help="sweeps on a running control plane (cdc serve)")
     ss = sw.add_subparsers(dest="sweep_command", metavar="ACTION")
     ss.required = True
     p = ss.add_parser("submit", help="POST /sweeps: --grid FIELD=V1,V2 ... over a base config (the cdc run flags)")
     add_run_flags(p)
     _common(p)
-    p.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...",
-                   help="a grid axis, e.g. --grid rch=0.25,0.5,1 --grid map=random-32-32-20,maze-32-32-2 (repeatable)")
-    p.add_argument("--file", default=None, help="a JSON sweep spec {\"grid\": {...}, \"base\": {...}} instead")
-    p.add_argument("--name", default=None)
+    _grid_flags(p, "e.g. --grid rch=0.25,0.5,1 --grid map=random-32-32-20,maze-32-32-2")
     p.add_argument("--wait", action="store_true", help="wait until every cell has finished")
     p.set_defaults(func=cmd_sweep_submit)
 
     p = ss.add_parser("run", help="run a sweep here without a server, on the process pool or on Ray "
                                   "(resumable: --resume ID runs only the cells that did not complete)")
     add_run_flags(p)
-    p.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...",
-                   help="a grid axis, as for submit (repeatable)")
-    p.add_argument("--file", default=None, help="a JSON sweep spec {\"grid\": {...}, \"base\": {...}} instead")
-    p.add_argument("--name", default=None)
+    _grid_flags(p, "as for submit")
     p.add_argument("--resume", default=None, metavar="SWEEP_ID", help="finish a sweep an earlier run left unfinished")
     p.add_argument("--backend", default="pool", choices=["pool", "ray"],
                    help="worker processes on this host (pool, default) or Ray tasks (ray)")

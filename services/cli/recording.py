@@ -13,6 +13,7 @@ import json
 import sys
 
 from services.recorder import mcap_tools
+from services.recorder.payloads import payload_json
 from services.recorder.mcap_writer import RecordingError
 
 
@@ -54,40 +55,6 @@ def cmd_info(args) -> int:
     return 0
 
 
-def _jsonable(x):
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, (bytes, bytearray)):
-        return {"bytes_hex": bytes(x).hex()}
-    return x
-
-
-def _payload(encoding: str, data: bytes):
-    if encoding == "json":
-        try:
-            return json.loads(data)
-        except ValueError:
-            return {"invalid_json_hex": data.hex()}
-    if encoding == "msgpack":
-        from services.bus import schemas
-
-        try:
-            msg = schemas.decode(data)
-        except schemas.WireError as e:  # a malformed message, recorded as it crossed the bus
-            return {"undecodable": str(e), "bytes": len(data), "head_hex": data[:32].hex()}
-        msg.pop("obs", None)  # the decoded Observation object; its packed rows stay
-        return _jsonable(msg)
-    return {"bytes_hex": data[:64].hex(), "bytes": len(data)}
-
-
 def cmd_cat(args) -> int:
     if args.limit is not None and args.limit < 0:
         raise RecordingError(f"--limit: must be >= 0, got {args.limit}")
@@ -98,7 +65,7 @@ def cmd_cat(args) -> int:
         for topic, enc, ns, data in mcap_tools.messages(args.path, topics):
             if args.limit is not None and n >= args.limit:
                 break
-            payload = _payload(enc, data)
+            payload = payload_json(enc, data)
             if args.json:
                 out.write(json.dumps({"topic": topic, "log_time_ns": ns, "encoding": enc, "data": payload},
                                      separators=(",", ":")) + "\n")

@@ -1,16 +1,12 @@
-"""``cdc router``: a standalone Zenoh router process (mode router, scouting off).
+"""``cdc router``: a standalone Zenoh router process (:mod:`services.bus.router`).
 
-Used where the router must outlive (or be restarted independently of) the launcher: across
-network namespaces or hosts (``deploy/netns.py``), and for the router-restart fault. It prints
-one ready line on stdout once it listens, then runs until SIGTERM or SIGINT and closes cleanly.
-A ``--bus-config`` JSON5 file (``deploy/profiles``) adds TLS and access control.
-``--connect ENDPOINT`` makes it a host router of a mesh: it dials another router (the hub's)
-and prints ready only once that link is up; a hub it cannot reach within ``--connect-timeout``
-is an error (exit 2), not a router that silently serves its host alone.
+It prints one ready line on stdout once it listens (with ``--connect``: once the link to that
+router is up; none within ``--connect-timeout`` is an error, exit 2), then runs until SIGTERM or
+SIGINT and closes cleanly. A ``--bus-config`` JSON5 file (``deploy/profiles``) adds TLS and
+access control.
 """
 from __future__ import annotations
 
-import json
 import signal
 import sys
 import threading
@@ -30,10 +26,9 @@ def register(sub) -> None:
 
 
 def cmd_router(args) -> int:
-    from services.bus.session import BusConfig, open_session
+    from services.bus.router import router_config, run_router
 
-    if not args.listen and not args.bus_config:
-        raise ValueError("router: give --listen ENDPOINT (or a --bus-config with listen/endpoints)")
+    bus = router_config(args.listen, args.connect, args.connect_timeout, args.bus_config)
     stop = threading.Event()
 
     def on_signal(signum, frame):
@@ -41,28 +36,7 @@ def cmd_router(args) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    if args.connect_timeout <= 0:
-        raise ValueError(f"router: --connect-timeout must be > 0, got {args.connect_timeout}")
-    extra = {"connect/exit_on_failure": True, "connect/timeout_ms": int(args.connect_timeout * 1000)} if args.connect else {}
-    bus = BusConfig(mode="router", listen=list(args.listen), connect=list(args.connect), config_file=args.bus_config,
-                    extra=extra)
-    listening = json.loads(bus.to_zenoh().get_json("listen/endpoints"))
-    if isinstance(listening, dict):
-        listening = listening.get("router", [])
-    try:
-        session = open_session(bus)
-    except ConnectionError as e:
-        if args.connect:
-            raise ConnectionError(f"router: no router reachable at {', '.join(args.connect)} within "
-                                  f"{args.connect_timeout:g} s") from None
-        raise
-    try:
-        peers = f" connected={','.join(str(z) for z in session.info.routers_zid())}" if args.connect else ""
-        print(f"cdc router: ready zid={session.info.zid()} listen={','.join(map(str, listening))}{peers}", flush=True)
-        while not stop.wait(0.5):
-            pass
-    finally:
-        session.close()
+    run_router(bus, args.connect_timeout, stop, lambda line: print(line, flush=True))
     print("cdc router: closed", file=sys.stderr, flush=True)
     return 0
 
