@@ -75,6 +75,54 @@ def _step_ms(series: list[dict], t_from: int, t_to: int) -> dict | None:
             "mean": round(float(a.mean()), 3)}
 
 
+def _finished_row(call, eid: str, timeout: float) -> dict:
+    """Wait for a service-mode experiment to end; its deadline-miss row."""
+    _wait(call, eid, lambda e: e["status"] not in ("queued", "running"), timeout, "finish")
+    _, m = call("GET", f"/experiments/{eid}/metrics")
+    return {"id": eid, "status": m["status"], "deadline_miss_rate": _miss_rate(m),
+            "deadline_misses": m.get("deadline_misses"), "tnct": m.get("tnct")}
+
+
+def _repeat_rounds(opts: ApiBenchOptions, base: str, call, eid: str, totals: dict) -> int:
+    """Keep the experiment under load to its end: repeat the rounds (after a pause), each path's
+    results added to its first round's (``totals``: path -> load result); the number of rounds."""
+    from services.control_plane.loadgen import run_load
+
+    rounds = 1
+    while True:
+        time.sleep(opts.pause)
+        _, e = call("GET", f"/experiments/{eid}")
+        if e["status"] != "running":
+            break
+        for path, total in totals.items():
+            r = run_load(base, path, opts.requests, opts.concurrency, preconnect=not opts.cold)
+            total.latencies_s += r.latencies_s
+            total.errors += r.errors
+            for k, v in r.statuses.items():
+                total.statuses[k] = total.statuses.get(k, 0) + v
+            total.wall_s += r.wall_s
+        rounds += 1
+    return rounds
+
+
+def _checks(out: dict, requests: int, baseline: dict | None) -> dict:
+    lat = out["load"]["latency_ms"]
+    checks = {"p99_le_50ms": lat["p99"] is not None and lat["p99"] <= P99_LIMIT_MS,
+              "no_errors": out["load"]["errors"] == 0 and out["load"]["requests"] == requests,
+              "route_no_errors": out["load_route"]["errors"] == 0
+              and out["load_route"]["requests"] == requests,
+              "experiment_ran_during_load": bool(out["ran_during_load"])}
+    if "all_rounds" in out:
+        a = out["all_rounds"]
+        checks["all_rounds_p99_le_50ms"] = a["latency_ms"]["p99"] is not None and \
+            a["latency_ms"]["p99"] <= P99_LIMIT_MS
+        checks["all_rounds_no_errors"] = a["errors"] == 0 and out["all_rounds_route"]["errors"] == 0
+    if out["mode"] == "service":
+        b, l = baseline["deadline_miss_rate"], out["loaded"]["deadline_miss_rate"]
+        checks["deadline_misses_no_worse"] = (b is not None and l is not None and l <= b + MISS_SLACK)
+    return checks
+
+
 def run_bench(opts: ApiBenchOptions) -> dict:
     from services.control_plane.configs import service_mode_available
     from services.control_plane.loadgen import run_load
@@ -109,12 +157,7 @@ def run_bench(opts: ApiBenchOptions) -> dict:
             st, e0 = call("POST", "/experiments", cfg)
             if st != 201:
                 raise RuntimeError(f"bench api: submit failed ({st}): {e0}")
-            _wait(call, e0["id"], lambda e: e["status"] not in ("queued", "running"), steps * opts.tpkt * 4 + 120,
-                  "finish")
-            _, m0 = call("GET", f"/experiments/{e0['id']}/metrics")
-            baseline = {"id": e0["id"], "status": m0["status"], "deadline_miss_rate": _miss_rate(m0),
-                        "deadline_misses": m0.get("deadline_misses"), "tnct": m0.get("tnct")}
-            out["baseline"] = baseline
+            baseline = out["baseline"] = _finished_row(call, e0["id"], steps * opts.tpkt * 4 + 120)
 
         st, e1 = call("POST", "/experiments", cfg)
         if st != 201:
@@ -133,25 +176,9 @@ def run_bench(opts: ApiBenchOptions) -> dict:
         out["ran_during_load"] = e["status"] == "running" and t_end > t_start
         out["steps_during_load"] = [t_start, t_end]
         if mode == "service" and not opts.once:
-            # keep the experiment under load to its end: repeat the rounds (after a pause)
-            totals = {"fast": load, "route": route}
-            rounds = 1
-            while True:
-                time.sleep(opts.pause)
-                _, e = call("GET", f"/experiments/{eid}")
-                if e["status"] != "running":
-                    break
-                for key, path in (("fast", fast_path), ("route", route_path)):
-                    r = run_load(base, path, opts.requests, opts.concurrency, preconnect=not opts.cold)
-                    total = totals[key]
-                    total.latencies_s += r.latencies_s
-                    total.errors += r.errors
-                    for k, v in r.statuses.items():
-                        total.statuses[k] = total.statuses.get(k, 0) + v
-                    total.wall_s += r.wall_s
-                rounds += 1
-            out["all_rounds"] = dict(totals["fast"].summary(), rounds=rounds)
-            out["all_rounds_route"] = dict(totals["route"].summary(), rounds=rounds)
+            rounds = _repeat_rounds(opts, base, call, eid, {fast_path: load, route_path: route})
+            out["all_rounds"] = dict(load.summary(), rounds=rounds)
+            out["all_rounds_route"] = dict(route.summary(), rounds=rounds)
         if mode == "batch":
             call("POST", f"/experiments/{eid}/stop")
             _wait(call, eid, lambda e: e["status"] not in ("queued", "running"), 60, "stop")
@@ -161,26 +188,9 @@ def run_bench(opts: ApiBenchOptions) -> dict:
             out["step_ms_before_load"] = _step_ms(series, max(0, t_start - n), t_start)
             out["step_ms_during_load"] = _step_ms(series, t_start, t_end)
         else:
-            _wait(call, eid, lambda e: e["status"] not in ("queued", "running"), steps * opts.tpkt * 4 + 120, "finish")
-            _, m1 = call("GET", f"/experiments/{eid}/metrics")
-            out["loaded"] = {"id": eid, "status": m1["status"], "deadline_miss_rate": _miss_rate(m1),
-                             "deadline_misses": m1.get("deadline_misses"), "tnct": m1.get("tnct")}
-        lat = out["load"]["latency_ms"]
-        checks = {"p99_le_50ms": lat["p99"] is not None and lat["p99"] <= P99_LIMIT_MS,
-                  "no_errors": out["load"]["errors"] == 0 and out["load"]["requests"] == opts.requests,
-                  "route_no_errors": out["load_route"]["errors"] == 0
-                  and out["load_route"]["requests"] == opts.requests,
-                  "experiment_ran_during_load": bool(out["ran_during_load"])}
-        if "all_rounds" in out:
-            a = out["all_rounds"]
-            checks["all_rounds_p99_le_50ms"] = a["latency_ms"]["p99"] is not None and \
-                a["latency_ms"]["p99"] <= P99_LIMIT_MS
-            checks["all_rounds_no_errors"] = a["errors"] == 0 and out["all_rounds_route"]["errors"] == 0
-        if mode == "service":
-            b, l = baseline["deadline_miss_rate"], out["loaded"]["deadline_miss_rate"]
-            checks["deadline_misses_no_worse"] = (b is not None and l is not None and l <= b + MISS_SLACK)
-        out["checks"] = checks
-        out["pass"] = all(checks.values())
+            out["loaded"] = _finished_row(call, eid, steps * opts.tpkt * 4 + 120)
+        out["checks"] = _checks(out, opts.requests, baseline)
+        out["pass"] = all(out["checks"].values())
         return out
     finally:
         if srv is not None:
