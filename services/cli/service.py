@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
-from services.runner.flags import add_run_flags, config_from_args
+from services.runner.flags import add_run_flags, config_from_args, config_from_profile
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -48,10 +47,7 @@ def cmd_launch(args) -> int:
     from services.runner.summary import format_summary
 
     if args.profile:
-        prof = json.loads(Path(args.profile).read_text())
-        from services.runner.config import RunConfig
-
-        cfg = RunConfig.from_dict({**prof.get("config", {}), "mode": "service"}).validate()
+        cfg = config_from_profile(args.profile)
     else:
         args.mode = "service"
         cfg = config_from_args(args)

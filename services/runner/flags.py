@@ -63,6 +63,14 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      record=args.record, record_bus=args.record_bus).validate()
 
 
+def config_from_profile(path: str) -> RunConfig:
+    """The service-mode run of a launch profile from deploy/ (its ``config`` object)."""
+    from pathlib import Path
+
+    prof = json.loads(Path(path).read_text())
+    return RunConfig.from_dict({**prof.get("config", {}), "mode": "service"}).validate()
+
+
 def run_experiment(cfg: RunConfig, progress: bool) -> dict:
     """One experiment in its mode; the summary. ``progress``: a bar (batch, on a terminal) or the service run's."""
     import sys
