@@ -178,7 +178,7 @@ class Topology:
         return int(name.split("/", 1)[1]) % len(self.links) if name.startswith("edge/") else None
 
     def wrap(self, name: str) -> list[str]:
-        """Launch's ``wrap``: world/channel/cloud in the hub, edge/k in edge namespace k % E."""
+        """ServiceRun's ``wrap``: world/channel/cloud in the hub, edge/k in edge namespace k % E."""
         k = self.host_of(name)
         return self.prefix(self.hub if k is None else self.links[k].ns)
 
@@ -190,7 +190,7 @@ class Topology:
         return f"{self.proto}/{self.links[k].edge_addr}:{ROUTER_PORT}"
 
     def endpoint_for(self, name: str) -> str:
-        """Launch's ``child_endpoint``: in a mesh an edge dials its own host's router, else the hub's."""
+        """ServiceRun's ``child_endpoint``: in a mesh an edge dials its own host's router, else the hub's."""
         k = self.host_of(name)
         return self.hub_endpoint() if k is None or not self.mesh else self.host_endpoint(k)
 

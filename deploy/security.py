@@ -6,7 +6,7 @@
 - ``router.json5``: for ``cdc router --bus-config``: TLS-only listener ``listen``, mTLS against the
   run's CA, ACL default deny, ``cdc/<run_id>/**`` allowed to the run's certificate CN only;
 - ``client.json5``: for every process of the run (``--bus-config``, and ``bus_config=`` of
-  :class:`services.runner.service.Launch`): the run's client certificate, TLS only, fast reconnect.
+  :class:`services.runner.service.ServiceRun`): the run's client certificate, TLS only, fast reconnect.
 
 ``hosts`` are the addresses clients dial (the router certificate's subjectAltName).
 

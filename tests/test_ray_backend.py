@@ -17,7 +17,7 @@ import psutil
 import pytest
 from sqlalchemy.exc import OperationalError
 
-from services.control_plane.ray_backend import LocalRayHead
+from services.control_plane.executors.ray import LocalRayHead
 from services.control_plane.store import Store
 
 from tests.conftest import assert_usage_error, cdc_command, run_cdc

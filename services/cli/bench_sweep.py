@@ -78,7 +78,7 @@ def cmd_bench_sweep(args) -> int:
         head = None
         address = args.ray_address
         if address is None:
-            from services.control_plane.ray_backend import LocalRayHead
+            from services.control_plane.executors.ray import LocalRayHead
 
             head = LocalRayHead(num_cpus=args.workers).__enter__()
             address = head.address

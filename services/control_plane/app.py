@@ -2,7 +2,7 @@
 
 Routers: :mod:`.routers.experiments`, :mod:`.routers.sweeps`, :mod:`.routers.live` (stream,
 dashboard support); the dashboard itself is ``static/`` served at ``/``. On start the store is
-migrated, leftovers of a dead control plane are reaped (see :mod:`.runner`) and the queue starts.
+migrated, leftovers of a dead control plane are reaped (see :mod:`.dispatcher`) and the queue starts.
 """
 from __future__ import annotations
 
@@ -23,7 +23,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .configs import ConfigValidator, FieldError
 from .routers import token_ok
-from .runner import Launcher, make_executor
+from .dispatcher import ExperimentDispatcher
+from .executors import make_executor
 from .settings import Settings
 from .store import Store
 
@@ -34,21 +35,21 @@ log = logging.getLogger("cdc.control_plane")
 class State:
     """What the routers share (``request.app.state.cp``)."""
 
-    def __init__(self, settings: Settings, start_runner: bool = True):
+    def __init__(self, settings: Settings, start_dispatcher: bool = True):
         self.settings = settings
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         self._lock_file = None
         self.store = Store(settings.db_url)
         self.validator = ConfigValidator(settings)
         try:
-            executor = make_executor(settings) if start_runner else None
+            executor = make_executor(settings) if start_dispatcher else None
         except BaseException:
             self.store.close()
             raise
         if settings.max_parallel is None:  # "as many as the backend has CPUs" (the Ray default)
             settings.max_parallel = executor.cpus() if executor is not None else 1
-        self.launcher = Launcher(settings, self.store, executor=executor)
-        self.start_runner = start_runner
+        self.dispatcher = ExperimentDispatcher(settings, self.store, executor=executor)
+        self.start_dispatcher = start_dispatcher
 
     def acquire_data_dir(self) -> None:
         """One control plane per data directory and per store (a second would reap the first one's runs)."""
@@ -72,12 +73,12 @@ class State:
     def start(self) -> None:
         if self._lock_file is None:
             self.acquire_data_dir()
-        if self.start_runner:
-            self.launcher.start()
+        if self.start_dispatcher:
+            self.dispatcher.start()
 
     def stop(self) -> None:
-        if self.start_runner:
-            self.launcher.shutdown(grace_s=self.settings.stop_grace_s)
+        if self.start_dispatcher:
+            self.dispatcher.shutdown(grace_s=self.settings.stop_grace_s)
         self.store.close()
         if self._lock_file is not None:
             self._lock_file.close()
@@ -171,9 +172,9 @@ def error_body(field: str | None, message: str, errors: list[dict] | None = None
                                                                      if field else [])}
 
 
-def create_app(settings: Settings | None = None, start_runner: bool = True) -> FastAPI:
+def create_app(settings: Settings | None = None, start_dispatcher: bool = True) -> FastAPI:
     settings = settings or Settings()
-    cp = State(settings, start_runner=start_runner)
+    cp = State(settings, start_dispatcher=start_dispatcher)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -1,8 +1,9 @@
 """A sweep run to completion without the HTTP server: ``cdc sweep run``.
 
-It is the control plane's own queue (the store, the validator, the :class:`.runner.Launcher`)
-restricted to one sweep, on either backend: the cells land in the same store a ``cdc serve`` on
-that data directory shows, and the same lock keeps the two from sharing a data directory at once.
+It is the control plane's own queue (the store, the validator, the
+:class:`.dispatcher.ExperimentDispatcher`) restricted to one sweep, on either backend: the cells
+land in the same store a ``cdc serve`` on that data directory shows, and the same lock keeps the
+two from sharing a data directory at once.
 
 Resuming: a sweep run killed part-way (its terminal closed, the machine rebooted) leaves its
 finished cells in the store. ``run_sweep(..., resume=SID)`` first recovers the store (cells left
@@ -16,7 +17,8 @@ from typing import Callable
 
 from .app import State
 from .routers.sweeps import aggregate
-from .runner import Launcher, make_executor
+from .dispatcher import ExperimentDispatcher
+from .executors import make_executor
 from .settings import Settings
 from .store import TERMINAL
 
@@ -35,8 +37,8 @@ def run_sweep(settings: Settings, grid: dict | None = None, base: dict | None = 
     propagates; the sweep can then be resumed."""
     if (resume is None) == (grid is None):
         raise SweepRunError("--grid: give a grid to run, or --resume SWEEP_ID, not both")
-    state = State(settings, start_runner=False)
-    launcher = executor = None
+    state = State(settings, start_dispatcher=False)
+    dispatcher = executor = None
     try:
         try:
             state.acquire_data_dir()
@@ -58,11 +60,11 @@ def run_sweep(settings: Settings, grid: dict | None = None, base: dict | None = 
             except FieldError as e:
                 raise SweepRunError(e.message) from None
             sid, _ = state.store.create_sweep(name, {"grid": grid, "base": base or {}}, axes, cells)
-        launcher = Launcher(settings, state.store, executor=executor, sweep_id=sid)
-        launcher.recover()  # cells a killed run left 'running' become 'interrupted' ...
+        dispatcher = ExperimentDispatcher(settings, state.store, executor=executor, sweep_id=sid)
+        dispatcher.recover()  # cells a killed run left 'running' become 'interrupted' ...
         requeued = state.store.requeue_unfinished(sid) if resume is not None else []  # ... and run again
         t0 = time.monotonic()
-        launcher.start()
+        dispatcher.start()
         last_done = -1
         while True:
             rows = state.store.sweep_cells(sid)
@@ -79,8 +81,8 @@ def run_sweep(settings: Settings, grid: dict | None = None, base: dict | None = 
         agg.update(wall_s=round(wall, 3), backend=executor.describe(), resumed=len(requeued) if resume else None)
         return agg
     finally:
-        if launcher is not None:
-            launcher.shutdown(grace_s=settings.stop_grace_s)  # (closes the executor too)
+        if dispatcher is not None:
+            dispatcher.shutdown(grace_s=settings.stop_grace_s)  # (closes the executor too)
         elif executor is not None:
             executor.close()
         state.stop()

@@ -9,7 +9,7 @@ It stops cleanly on SIGTERM (status ``stopped`` when a stop was requested throug
 ``interrupted`` otherwise) and when the store says a stop was requested. When its parent, the
 control plane, dies, the worker carries on: the run is bounded by its step count, it records
 every step as before and its final status and summary at the end, and a restarted control plane
-re-adopts it (see :mod:`.runner`). It never depends on the control plane being there.
+re-adopts it (see :mod:`.dispatcher`). It never depends on the control plane being there.
 """
 from __future__ import annotations
 
@@ -217,7 +217,7 @@ class Worker:
 def execute(store: Store, eid: str, data_dir: Path, maps_dir: str | None, ppid: int | None = None,
             signals: bool = True) -> int:
     """Run experiment ``eid`` in this process; every outcome ends in the store. The pool's child
-    process (``main``) and the Ray backend's task (:mod:`.ray_backend`) both call it.
+    process (``main``) and the Ray executor's task (:mod:`.executors.ray`) both call it.
 
     ``ppid``: the control plane's pid, watched so a worker that outlives it says so (None on Ray:
     a Ray task's parent is its raylet). ``signals``: stop on SIGTERM/SIGINT (a Ray task instead

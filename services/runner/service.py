@@ -77,7 +77,7 @@ def edge_argv(cfg, config_path: str, endpoint: str, run_id: str, edge_index: int
     return argv
 
 
-class Launch:
+class ServiceRun:
     """One running service-mode experiment (processes, router, recorder)."""
 
     def __init__(self, cfg: RunConfig, run_dir: str | Path | None = None, run_id: str | None = None,
@@ -216,13 +216,13 @@ class Launch:
 
 def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None = None,
                 stop: threading.Event | None = None, run_dir: str | Path | None = None,
-                faults: Callable[["Launch", int], None] | None = None, **launch_kwargs) -> dict:
+                faults: Callable[["ServiceRun", int], None] | None = None, **launch_kwargs) -> dict:
     """Run one service-mode experiment to the end; returns the same summary as batch mode plus
     ``latency``, ``deadline_misses`` and ``packets.lost_deadline``. ``faults(launch, t)`` is
     called after each step (tests inject process kills there)."""
     from services.runner.recording import BusRecorder
 
-    launch = Launch(cfg, run_dir, **launch_kwargs)
+    launch = ServiceRun(cfg, run_dir, **launch_kwargs)
     t_start = time.perf_counter()
     launch.start()
     rec_path = cfg.record or str(launch.run_dir / "recording.mcap")
@@ -342,7 +342,7 @@ def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
     return last
 
 
-def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: Launch) -> dict:
+def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: ServiceRun) -> dict:
     world = summary.pop("world")
     ch = finals.get("channel", {}).get("stats", {})
     cl = finals.get("cloud", {}).get("stats", {})

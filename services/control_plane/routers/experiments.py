@@ -63,7 +63,7 @@ def submit(body: ExperimentConfig, request: Request):  # type: ignore[valid-type
     c = cp(request)
     cfg = c.validator.experiment(body.model_dump())
     eid = c.store.create_experiment(cfg)
-    c.launcher.wake()
+    c.dispatcher.wake()
     return _json(exp_json(c.store.get_experiment_raw(eid)), 201, {"Location": f"/experiments/{eid}"})
 
 
@@ -138,7 +138,7 @@ def stop(eid: str, request: Request):
         raise HTTPException(409, f"experiment {eid} has already finished (status {before})")
     if before == "queued":
         return JSONResponse({"id": eid, "status": "stopped", "detail": "stopped before it started"})
-    c.launcher.stop(eid)
+    c.dispatcher.stop(eid)
     return JSONResponse({"id": eid, "status": "running", "detail": "stop requested; the run writes its summary "
                                                                     "and ends 'stopped'"}, status_code=202)
 

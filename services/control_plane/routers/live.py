@@ -132,5 +132,5 @@ def health(request: Request):
     c = cp(request)
     out = {"ok": True, "schema_version": c.store.version(), "auth": bool(c.settings.token)}
     if authorized(request):
-        out.update(running=c.launcher.running(), max_parallel=c.settings.max_parallel)
+        out.update(running=c.dispatcher.running(), max_parallel=c.settings.max_parallel)
     return out

@@ -85,7 +85,7 @@ def submit(body: SweepIn, request: Request):
     c = cp(request)
     axes, cells = c.validator.sweep(body.grid, body.base)
     sid, _ = c.store.create_sweep(body.name, {"grid": body.grid, "base": body.base}, axes, cells)
-    c.launcher.wake()
+    c.dispatcher.wake()
     return JSONResponse(aggregate(c.store.get_sweep(sid), c.store.sweep_cells(sid)), status_code=201,
                         headers={"Location": f"/sweeps/{sid}"})
 
@@ -134,7 +134,7 @@ def stop(sid: str, request: Request):
         raise HTTPException(409, f"sweep {sid} has already finished")
     for r in live:
         if c.store.request_stop(r["id"]) == "running":
-            c.launcher.stop(r["id"])
+            c.dispatcher.stop(r["id"])
     return JSONResponse({"id": sid, "stopping": len(live)}, status_code=202)
 
 
@@ -147,7 +147,7 @@ def resume(sid: str, request: Request):
     ids = c.store.requeue_unfinished(sid)
     if not ids:
         raise HTTPException(409, f"sweep {sid} has no cell to resume (each one completed, or is queued or running)")
-    c.launcher.wake()
+    c.dispatcher.wake()
     return JSONResponse({"id": sid, "requeued": len(ids), "experiments": ids}, status_code=202)
 
 

@@ -1,9 +1,10 @@
-"""The Ray backend: each experiment a Ray task on a cluster, the same worker code as the pool.
+"""The Ray executor: each experiment a Ray task on a cluster, the same worker code as the pool.
 
-``cdc serve --backend ray`` and ``cdc sweep run --backend ray`` hand the launcher a
-:class:`RayExecutor` instead of the process pool. A task runs :func:`.worker.execute` (what the
-pool's child process runs) in a Ray worker process, so a seeded batch-mode cell gives the same
-result on either backend, and it writes to the same store as a pool worker would.
+``cdc serve --backend ray`` and ``cdc sweep run --backend ray`` hand the dispatcher a
+:class:`RayExecutor` instead of the process pool (:class:`.pool.PoolExecutor`). A task runs
+:func:`services.control_plane.worker.execute` (what the pool's child process runs) in a Ray
+worker process, so a seeded batch-mode cell gives the same result on either backend, and it
+writes to the same store as a pool worker would.
 
 What a user needs to know:
 
@@ -26,7 +27,7 @@ What a user needs to know:
   worker's watchdog polls it each second) and it ends as on the pool, summary written; a task
   that ignores it is cancelled with force after the grace period.
 * **Threads.** Tasks ask for one CPU each and run one BLAS thread (the job's environment and
-  :func:`services.runner.threads.one_thread`); the launcher keeps at most ``max_parallel``
+  :func:`services.runner.threads.one_thread`); the dispatcher keeps at most ``max_parallel``
   tasks in flight (default: the cluster's CPUs).
 * **Control-plane death.** Ray tasks share their driver's fate: when the control plane dies its
   tasks end too, and the restarted control plane marks them ``interrupted`` (a resumed sweep
@@ -44,10 +45,10 @@ from pathlib import Path
 
 from services.runner.threads import one_thread_env
 
-from .runner import store_key
-from .serverproc import free_port
-from .settings import Settings
-from .worker import ENV_MARKER
+from ..serverproc import free_port
+from ..settings import Settings
+from ..worker import ENV_MARKER
+from .base import Executor, ExperimentTask, last_log_line, run_marker, worker_log_path
 
 log = logging.getLogger("cdc.control_plane")
 PROBE_TIMEOUT_S = 120.0  # a fresh worker on a loaded 2-core host imports the project in ~5-20 s
@@ -99,15 +100,15 @@ def probe_task() -> dict:
 
 
 def run_task(db_url: str, eid: str, data_dir: str, maps_dir: str | None, marker: str) -> dict:
-    """One experiment in this Ray worker process: :func:`.worker.execute`, its output to the run's
-    ``worker.log`` as on the pool, the run's marker in the environment of whatever it starts (the
-    service mode's role processes) so the launcher can find leftovers."""
+    """One experiment in this Ray worker process: :func:`~services.control_plane.worker.execute`,
+    its output to the run's ``worker.log`` as on the pool, the run's marker in the environment of
+    whatever it starts (the service mode's role processes) so the dispatcher can find leftovers."""
     import ray
 
     from services.runner.threads import one_thread
 
-    from .store import Store
-    from .worker import execute
+    from ..store import Store
+    from ..worker import execute
 
     one_thread()
     run_dir = Path(data_dir) / eid
@@ -130,9 +131,8 @@ def run_task(db_url: str, eid: str, data_dir: str, maps_dir: str | None, marker:
     return {"rc": rc, "pid": os.getpid(), "node": node}
 
 
-class RayTask:
-    """The launcher's handle on one experiment's task (the pool's is ``runner._Child``)."""
-    adopted = False
+class RayTask(ExperimentTask):
+    """The dispatcher's handle on one experiment's Ray task (the pool's is :class:`.pool.WorkerProcess`)."""
 
     def __init__(self, eid: str, ref, attempt: int, log_path: str):
         self.eid = eid
@@ -179,7 +179,7 @@ class RayTask:
         return 1 if isinstance(val, RayTaskError) else None
 
     def death(self) -> str | None:
-        """Ray's reason when the task died under it (worker or node lost): the launcher retries
+        """Ray's reason when the task died under it (worker or node lost): the dispatcher retries
         once. None when it returned, raised (a RayTaskError: not retried) or was cancelled by us."""
         kind, val = self.outcome()
         if kind == "ok":
@@ -194,9 +194,7 @@ class RayTask:
         kind, val = self.outcome()
         if kind == "error":
             return f"on the Ray worker: {_worker_error(val)}"
-        from .runner import _tail
-
-        return _tail(self.log_path)
+        return last_log_line(self.log_path)
 
     def request_stop(self) -> None:
         pass  # the store's stop flag reaches the task; the worker ends its loop and writes its summary
@@ -216,14 +214,13 @@ class RayTask:
             ray.cancel(self.ref, force=True)
 
 
-class RayExecutor:
+class RayExecutor(Executor):
     """Experiments as Ray tasks. Connects (or starts a local Ray instance) and probes a worker on
     construction, so every set-up problem surfaces before an experiment is claimed."""
     name = "ray"
 
     def __init__(self, settings: Settings):
-        self.settings = settings
-        self.key = store_key(settings)
+        super().__init__(settings)
         try:
             import ray
         except ImportError:
@@ -263,10 +260,10 @@ class RayExecutor:
 
     def start(self, eid: str, cfg: dict, attempt: int = 1) -> RayTask:
         s = self.settings
-        run_dir = s.data_dir / eid
-        run_dir.mkdir(parents=True, exist_ok=True)
-        ref = self._run.remote(s.db_url, eid, str(s.data_dir), s.maps_dir, f"{self.key}:{eid}")
-        return RayTask(eid, ref, attempt, str(run_dir / "worker.log"))
+        log_path = worker_log_path(s, eid)
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        ref = self._run.remote(s.db_url, eid, str(s.data_dir), s.maps_dir, run_marker(self.key, eid))
+        return RayTask(eid, ref, attempt, str(log_path))
 
     def describe(self) -> dict:
         return {"backend": self.name, "ray_address": self.address or "local", "cpus": self.cpus()}

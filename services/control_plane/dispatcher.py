@@ -1,10 +1,11 @@
-"""The bounded queue: at most K experiments run at once, each in a worker child process.
+"""The experiment dispatcher: at most K experiments run at once, each on the executor.
 
-A launcher thread claims the oldest queued experiment, starts
-``python -m services.control_plane.worker`` for it in a new session (so the worker and whatever
-it starts form one process group), records the PID in the store, and reaps the child when it
-exits. Stops are asked of the worker with SIGTERM; a worker that does not finish within the
-grace period loses its whole process group to SIGKILL.
+A dispatcher thread claims the oldest queued experiment, starts it on the executor
+(:mod:`.executors`: a worker child process of this host, ``python -m services.control_plane.worker``
+in a new session so the worker and whatever it starts form one process group; or a Ray task),
+records the PID in the store, and reaps the task when it ends. Stops are asked of the task
+(a pool worker gets SIGTERM; a Ray task reads the store's flag); one that does not finish within
+the grace period is killed with all it started (:meth:`.executors.ExperimentTask.kill_all`).
 
 Recovery on start: every experiment the store still marks ``running`` belonged to a control
 plane that died. Workers do not depend on their control plane (they run on, bounded by their step
@@ -20,199 +21,35 @@ killed it (what it recorded up to then stays), ``failed`` with its exit code oth
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import signal
-import subprocess
-import sys
 import threading
 import time
-from dataclasses import dataclass, field
 
-from services.runner.threads import one_thread_env
-
+from .executors import Executor, ExperimentTask, PoolExecutor, store_key, worker_log_path
+from .executors.pool import WorkerProcess
 from .settings import Settings
 from .store import Store
-from .worker import ENV_DB_URL, ENV_MARKER
+from .worker import ENV_MARKER
 
 log = logging.getLogger("cdc.control_plane")
-WORKER_MODULE = "services.control_plane.worker"
 
 
-def store_key(settings: Settings) -> str:
-    return hashlib.sha256(settings.db_url.encode()).hexdigest()[:16]
+class ExperimentDispatcher:
+    """Claims queued experiments from the store, starts each on the executor while fewer than
+    ``max_parallel`` run, stops them when asked and records how each ended (see the module doc)."""
 
-
-@dataclass
-class _Child:
-    """A worker: one this control plane started (``proc``), or one it re-adopted (``proc`` None)."""
-    eid: str
-    proc: subprocess.Popen | None
-    pid: int = 0
-    started: float = field(default_factory=time.monotonic)
-    stop_deadline: float | None = None
-    log_path: str = ""
-    started_at: float | None = None  # the experiment's claim time (wall clock), to tell a recycled pid
-    attempt: int = 1
-
-    def __post_init__(self) -> None:
-        if self.proc is not None:
-            self.pid = self.proc.pid
-
-    @property
-    def adopted(self) -> bool:
-        return self.proc is None
-
-    def alive(self) -> bool:
-        if self.proc is not None:
-            return self.proc.poll() is None
-        return _is_our_worker(self.pid, self.eid, self.started_at)
-
-    def returncode(self) -> int | None:
-        return None if self.proc is None else self.proc.returncode
-
-    def error_line(self) -> str:
-        return _tail(self.log_path)
-
-    def request_stop(self) -> None:
-        """The API asked for a stop (the store's flag is set): SIGTERM, on which the worker ends its
-        loop and writes its summary."""
-        self.signal(signal.SIGTERM)
-
-    def death(self) -> str | None:
-        """Why the run died under its executor, when that calls for a retry: never for a pool worker
-        (a killed worker ends ``interrupted``, as before). See :class:`.ray_backend.RayTask`."""
-        return None
-
-    def kill_all(self) -> None:
-        """SIGKILL the worker and whatever it left in its process group (not a re-adopted worker's
-        group once it is gone: its pid may be recycled)."""
-        if self.proc is not None or self.alive():
-            _kill_group(self.pid)
-
-    def wait(self, timeout: float) -> bool:
-        """Wait up to ``timeout`` s for the worker to exit; True if it did."""
-        if self.proc is not None:
-            try:
-                self.proc.wait(timeout=max(0.1, timeout))
-            except subprocess.TimeoutExpired:
-                return False
-            return True
-        deadline = time.monotonic() + timeout
-        while self.alive() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        return not self.alive()
-
-    def signal(self, sig: int) -> None:
-        try:
-            if self.proc is not None:
-                self.proc.send_signal(sig)
-            elif _is_our_worker(self.pid, self.eid, self.started_at):
-                os.kill(self.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
-
-
-def _is_our_worker(pid: int, eid: str, not_before: float | None = None) -> bool:
-    """``pid`` is a live (not zombie) worker process of experiment ``eid`` and, when ``not_before``
-    (the experiment's claim time) is given, started after it: so a recycled pid is never taken for it."""
-    import psutil
-
-    try:
-        p = psutil.Process(pid)
-        if p.status() == psutil.STATUS_ZOMBIE:
-            return False
-        cmd = p.cmdline()
-        created = p.create_time()
-    except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
-        return False
-    if not_before is not None and created < not_before - 2.0:
-        return False
-    return any(WORKER_MODULE in c for c in cmd) and eid in cmd
-
-
-def _kill_group(pid: int, sig: int = signal.SIGKILL) -> None:
-    """Signal the process group a worker leads (workers start their own session, so pgid == pid)."""
-    try:
-        os.killpg(pid, sig)
-    except (ProcessLookupError, PermissionError):
-        pass
-
-
-def _tail(path: str, n: int = 600) -> str:
-    try:
-        with open(path, "rb") as f:
-            f.seek(0, os.SEEK_END)
-            size = f.tell()
-            f.seek(max(0, size - n))
-            lines = [ln for ln in f.read().decode(errors="replace").strip().splitlines() if ln.strip()]
-            return lines[-1] if lines else ""
-    except OSError:
-        return ""
-
-
-class PoolExecutor:
-    """Each experiment in a worker child process of this host (``python -m services.control_plane.worker``)."""
-    name = "pool"
-
-    def __init__(self, settings: Settings):
-        self.settings = settings
-        self.key = store_key(settings)
-
-    def start(self, eid: str, cfg: dict, attempt: int = 1) -> _Child:
-        s = self.settings
-        run_dir = s.data_dir / eid
-        run_dir.mkdir(parents=True, exist_ok=True)
-        log_path = str(run_dir / "worker.log")
-        # Batch runs are logical-time (their results do not depend on timing): they yield the CPU to
-        # the API and to service-mode runs, whose deadlines are real.
-        nice = 10 if cfg.get("mode", "batch") == "batch" else 0
-        # The store URL goes through the environment, not argv: a database URL may carry a password,
-        # and every user can read a process's command line.
-        cmd = [sys.executable, "-m", WORKER_MODULE, "--id", eid, "--data-dir", str(s.data_dir), "--nice", str(nice)]
-        if s.maps_dir:
-            cmd += ["--maps-dir", s.maps_dir]
-        env = dict(os.environ)
-        env[ENV_DB_URL] = s.db_url
-        env[ENV_MARKER] = f"{self.key}:{eid}"
-        env.setdefault("PYTHONUNBUFFERED", "1")
-        one_thread_env(env)  # a batch episode is one core's work (services/runner/threads.py)
-        with open(log_path, "ab") as logf:
-            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT, env=env,
-                                    start_new_session=True, close_fds=True)
-        return _Child(eid, proc, log_path=log_path, attempt=attempt)
-
-    def cpus(self) -> int:
-        return os.cpu_count() or 1
-
-    def describe(self) -> dict:
-        return {"backend": self.name}
-
-    def close(self) -> None:
-        pass
-
-
-def make_executor(settings: Settings):
-    """The settings' backend: ``pool`` (worker processes here) or ``ray`` (Ray tasks; connects, and
-    checks that a worker can import the project, before anything runs)."""
-    if settings.backend == "ray":
-        from .ray_backend import RayExecutor
-
-        return RayExecutor(settings)
-    return PoolExecutor(settings)
-
-
-class Launcher:
-    def __init__(self, settings: Settings, store: Store, executor=None, sweep_id: str | None = None):
-        """``executor``: where experiments run (default :class:`PoolExecutor`); ``sweep_id``: claim
-        only that sweep's experiments (``cdc sweep run``), else every queued one."""
+    def __init__(self, settings: Settings, store: Store, executor: Executor | None = None,
+                 sweep_id: str | None = None):
+        """``executor``: where experiments run (default :class:`.executors.PoolExecutor`); ``sweep_id``:
+        claim only that sweep's experiments (``cdc sweep run``), else every queued one."""
         self.settings = settings
         self.store = store
         self.key = store_key(settings)
         self.executor = executor if executor is not None else PoolExecutor(settings)
         self.sweep_id = sweep_id
-        self.children: dict = {}
+        self.children: dict[str, ExperimentTask] = {}
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._quit = threading.Event()
@@ -221,7 +58,7 @@ class Launcher:
     # -- life cycle ----------------------------------------------------------------------------
     def start(self) -> None:
         self.recover()
-        self._thread = threading.Thread(target=self._loop, name="launcher", daemon=True)
+        self._thread = threading.Thread(target=self._loop, name="dispatcher", daemon=True)
         self._thread.start()
 
     def wake(self) -> None:
@@ -259,11 +96,11 @@ class Launcher:
         adopted, lost = [], []
         for exp in self.store.experiments_with_status(["running"]):
             eid, pid = exp["id"], exp.get("pid")
-            if pid and _is_our_worker(pid, eid, exp.get("started_at")):
+            worker = WorkerProcess.adopt(eid, pid, exp.get("started_at"), str(worker_log_path(self.settings, eid)))
+            if worker is not None:
                 log.warning("re-adopting worker of %s (pid %s)", eid, pid)
                 with self._lock:
-                    self.children[eid] = _Child(eid, None, pid=pid, started_at=exp.get("started_at"),
-                                                log_path=str(self.settings.data_dir / eid / "worker.log"))
+                    self.children[eid] = worker
                 self.store.note(eid, f"re-adopted by the restarted control plane (worker pid {pid})")
                 adopted.append(eid)
                 continue
@@ -315,7 +152,7 @@ class Launcher:
                 self._enforce_stops()
                 self._fill()
             except Exception:  # keep the queue alive; the store may be briefly locked
-                log.exception("launcher iteration failed")
+                log.exception("dispatcher iteration failed")
             self._wake.wait(0.2)
             self._wake.clear()
 
