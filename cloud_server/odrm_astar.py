@@ -158,5 +158,6 @@ class OdrmAStar:
             "timeouts": sum(x["status"] in ("partial", "timeout") for x in ran),
             "no_plan": sum(x["status"] == "timeout" for x in ran),
             "plan_ms_mean": round(float(plan_ms.mean()), 3),
+            "plan_ms_p50": round(float(np.median(plan_ms)), 3),
             "plan_ms_p99": round(float(np.percentile(plan_ms, 99)), 3),
         }}

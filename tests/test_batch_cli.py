@@ -162,7 +162,7 @@ def test_bench_sim_json_rows():
     for r in rows:
         assert r["map"] == GEN_MAP and r["agents"] == 32
         assert r["agent_steps_per_s"] > 0 and r["episode_s"] > 0
-    from services.bench.pogema_ref import load_pogema
+    from services.experiments.pogema_ref import load_pogema
 
     pogema, why = load_pogema()
     assert pogema is not None, f"POGEMA, the bench's reference, is installed by make setup: {why}"

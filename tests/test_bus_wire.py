@@ -168,7 +168,7 @@ def test_a_newer_observation_closes_an_open_step(world):
 
 @pytest.mark.timeout(120)
 def test_bare_fanout_reference_measures_real_rounds():
-    from services.bench.fanout import bare_round
+    from services.experiments.fanout import bare_round
 
     ref = bare_round(3, rounds=10, period_s=0.02, payload_bytes=1000)
     assert ref["timed_out_rounds"] == 0 and ref["rounds"] == 10

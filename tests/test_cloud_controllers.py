@@ -193,7 +193,7 @@ def test_expert_demonstrations(tmp_path):
 
 def test_bench_planners_smoke(tmp_path):
     png = tmp_path / "scaling.png"
-    from services.cli.bench_planners import mean_ci95
+    from services.experiments.stats import mean_ci95
 
     r = run_cdc("bench", "odrm", "--maps", "gen:random:16x16:0.2:seed=1", "--agents", "12", "--seeds", "2",
                 "--steps", "12", "--tau-ms", "1000", "--rch", "0.5,1", "--scaling-agents", "12", "--scaling-seeds", "1",

@@ -178,7 +178,7 @@ def torch_equal(x, y) -> bool:
 ])
 def test_bench_hybrid_bad_input_is_a_one_line_error(argv, field, tmp_path):
     p = subprocess.run([sys.executable, "-m", "services.cli", "bench", "hybrid", "--maps", MAP,
-                        "--cache", str(tmp_path / "c.jsonl"), *argv], capture_output=True, text=True, timeout=120)
+                        "--data-dir", str(tmp_path / "store"), *argv], capture_output=True, text=True, timeout=120)
     lines = [ln for ln in p.stderr.strip().splitlines() if ln]
     assert p.returncode == 2 and len(lines) == 1 and field in lines[0] and "Traceback" not in p.stderr
 
@@ -188,15 +188,15 @@ def test_bench_hybrid_names_a_missing_checkpoint(tmp_path):
 
     env = {**os.environ, "CDC_HYBRID_WEIGHTS": str(tmp_path / "gone.npz")}
     p = subprocess.run([sys.executable, "-m", "services.cli", "bench", "hybrid", "--maps", MAP, "--parts", "grid",
-                        "--cache", str(tmp_path / "c.jsonl")], capture_output=True, text=True, env=env, timeout=120)
+                        "--data-dir", str(tmp_path / "store")], capture_output=True, text=True, env=env, timeout=120)
     assert p.returncode == 2 and "gone.npz" in p.stderr and "Traceback" not in p.stderr
 
 
-def test_bench_hybrid_runs_caches_and_reports_paired_verdicts(tmp_path):
-    """A tiny real bench: every episode runs once, a rerun reads them all from the cache."""
+def test_bench_hybrid_runs_resumes_and_reports_paired_verdicts(tmp_path):
+    """A tiny real bench through the sweep store: every episode runs once, a rerun reads them all back."""
     argv = [sys.executable, "-m", "services.cli", "bench", "hybrid", "--maps", MAP, "--agents", "12", "--seeds", "2",
             "--steps", "12", "--rch", "0,1", "--parts", "grid,ablation", "--workers", "1", "--json",
-            "--cache", str(tmp_path / "c.jsonl"), "--verbose"]
+            "--data-dir", str(tmp_path / "store"), "--verbose"]
     first = subprocess.run(argv, capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr
     import json
@@ -210,29 +210,31 @@ def test_bench_hybrid_runs_caches_and_reports_paired_verdicts(tmp_path):
 
 
 def test_bench_hybrid_on_the_ideal_channel_with_a_binding_ablation_budget(tmp_path):
-    """``--channel ideal`` loses no packet and keys its own cache rows; ``--ablation-dl-share`` runs
+    """``--channel ideal`` loses no packet and keys its own cells; ``--ablation-dl-share`` runs
     the ablation's two controllers under C_DL = round(share K_o), apart from the grid's hybrid."""
     import json
 
-    from services.cli.bench_hybrid import _key, jobs_for
+    from services.experiments.grids import hybrid_jobs
+    from services.experiments.hybrid import cell_key, checkpoints, hybrid_sweeps, stored_results
 
-    jobs = jobs_for(("grid", "ablation"), (MAP,), (12,), (0.5,), (0, 1), 12, None, 0.25, 1000.0,
+    jobs = hybrid_jobs(("grid", "ablation"), (MAP,), (12,), (0.5,), (0, 1), 12, None, 0.25, 1000.0,
                     channel="ideal", ablation_dl_share=0.25)
     abl = [j for j in jobs if j.get("c_dl")]
     assert {j["controller"] for j in abl} == {"hybrid", "hybrid-noeem"} and {j["c_dl"] for j in abl} == {2}
     assert all(j["channel"] == "ideal" for j in jobs)
     ck = {"hybrid": "cloud_server/weights/hybrid.npz"}
     fbl = dict(jobs[1], channel="fbl")
-    assert "channel" in json.loads(_key(jobs[1], ck)) and "channel" not in json.loads(_key(fbl, ck))
+    assert "channel" in json.loads(cell_key(jobs[1], ck)) and "channel" not in json.loads(cell_key(fbl, ck))
     argv = [sys.executable, "-m", "services.cli", "bench", "hybrid", "--maps", MAP, "--agents", "12", "--seeds", "2",
             "--steps", "12", "--rch", "0.5", "--parts", "grid,ablation", "--workers", "1", "--json",
             "--only", "hybrid,hybrid-noeem", "--channel", "ideal", "--ablation-dl-share", "0.25",
-            "--cache", str(tmp_path / "c.jsonl")]
+            "--data-dir", str(tmp_path / "store")]
     p = subprocess.run(argv, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert out["channel"] == "ideal" and out["ablation"][0]["c_dl"] == 2
-    rows = [json.loads(ln)["result"] for ln in (tmp_path / "c.jsonl").read_text().splitlines()]
+    ran = [j for j in jobs if j["controller"] in ("hybrid", "hybrid-noeem")]
+    rows = list(stored_results(tmp_path / "store", hybrid_sweeps(ran, checkpoints())).values())
     assert len(rows) == 6 and all(r.get("ul_fbl_loss", 0.0) == 0.0 and r.get("dl_fbl_loss", 0.0) == 0.0 for r in rows)
     assert any(r.get("ul_delivered", 0) > 0 for r in rows)
 

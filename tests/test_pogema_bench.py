@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.bench.pogema_bench import SETS, bootstrap_ci, run_episode, set_map
+from services.experiments.pogema import SETS, run_episode, set_map
+from services.experiments.stats import bootstrap_ci
 from services.mapf.env import EnvConfig, LifelongEnv
 from services.mapf.maps import resolve_map
 

@@ -6,7 +6,8 @@ import json
 
 import pytest
 
-from services.cli.reproduce import part_sweeps, tnct_table, training_plan, verdicts
+from services.experiments.grids import part_sweeps, training_plan
+from services.experiments.verdicts import tnct_table, verdicts
 
 from tests.conftest import assert_usage_error, run_cdc
 
@@ -139,3 +140,19 @@ def test_training_and_service_parts_run_resume_and_report(tmp_path):
     assert len(sv) == 2 and all(c["seeds"] == 2 and c["steps"] == 2 * 12 for c in sv.values())
     assert all(c["deadline_misses"] >= 0 and isinstance(c["batch_mean"], float) for c in sv.values())
     assert (tmp_path / "docs" / "img" / "results" / "training.png").stat().st_size > 10_000
+
+
+def test_the_shipped_results_md_is_the_report_of_the_shipped_results_json():
+    """The stored sweeps are not shipped; their verdicts are (docs/results.json): the report rebuilt
+    from them is docs/results.md byte for byte, so the report's rules stay those that made it."""
+    import re
+    from pathlib import Path
+
+    from services.experiments.reports import markdown
+
+    root = Path(__file__).resolve().parent.parent / "docs"
+    v = json.loads((root / "results.json").read_text())
+    meta = v.pop("sweeps")
+    md = (root / "results.md").read_text()
+    figs = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert len(figs) >= 3 and markdown(v, figs, Path("runs/reproduce"), meta) == md

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from services.cli.bench_planners import paired_diff
+from services.experiments.stats import paired_diff
 
 BENCH_MAPS = ("random-32-32-20", "random-64-64-20", "maze-32-32-4", "den312d")
 CONTROLLERS = ("local-gru", "local-astar", "astar-plain", "local-gru-noil")
@@ -39,7 +39,7 @@ def _tnct(map_name: str, agents: int, seed: int, controller: str, maps_dir, step
 
 
 def tnct_table(maps, agents, seeds, controllers, variants: dict, maps_dir, steps, verbose=False) -> list[dict]:
-    from services.cli.bench_planners import mean_ci95
+    from services.experiments.stats import mean_ci95
 
     rows = []
     columns = [(c, c, None) for c in controllers] + [(name, "local-gru", path) for name, path in variants.items()]

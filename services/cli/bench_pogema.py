@@ -1,35 +1,16 @@
 """``cdc bench pogema``: our controllers inside POGEMA 1.4.0's lifelong benchmark
-(:mod:`services.bench.pogema_bench`), mean ``avg_throughput`` with 95 % bootstrap intervals,
-beside the published means of RHCR and Follower where the benchmark's raw data has them."""
+(:mod:`services.experiments.pogema`), mean ``avg_throughput`` with 95 % bootstrap intervals,
+beside the published means of RHCR and Follower where the benchmark's raw data has them.
+Argument parsing and printing only."""
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor
-
-# Published means of avg_throughput (pogema-benchmark raw_data_LMAPF, 128 maps or seeds per cell;
-# ../shared/notes/learned_mapf.md): (set, N) -> (RHCR, Follower).
-PUBLISHED = {("random", 8): (0.63, 0.59), ("random", 32): (2.29, 1.80), ("random", 64): (3.82, 2.42),
-             ("mazes", 64): (2.59, 1.65), ("warehouse", 128): (3.49, 3.15), ("warehouse", 192): (1.57, 3.94)}
 
 
-def _job(job: tuple) -> dict:
-    from services.bench.pogema_bench import run_episode, set_map
-    from services.runner.threads import one_thread
-
-    one_thread()
-    name, index, agents, controller, steps = job
-    r = run_episode(set_map(name, index), agents, controller, seed=index, steps=steps)
-    return {"set": name, "map": index, "agents": agents, "controller": controller, **r}
-
-
-def cmd_bench_pogema(args) -> int:
-    from services.bench.pogema_bench import CONTROLLERS, SETS, PogemaBenchError, bootstrap_ci
-    from services.bench.pogema_ref import load_pogema
+def _parse(args):
     from services.cli import UsageError
+    from services.experiments.pogema import CONTROLLERS, SETS
 
-    pogema, why = load_pogema()
-    if pogema is None:
-        raise UsageError(f"pogema: {why}")
     sets = [s for s in args.sets.split(",") if s]
     for s in sets:
         if s not in SETS:
@@ -50,30 +31,23 @@ def cmd_bench_pogema(args) -> int:
             raise UsageError(f"--agents: comma-separated integers, got {args.agents!r}") from None
         if min(agents_over) < 1:
             raise UsageError(f"--agents: positive integers, got {args.agents!r}")
-    jobs = []
-    for s in sets:
-        for n in agents_over or SETS[s]["agents"]:
-            for c in ctrls:
-                jobs += [(s, i, n, c, SETS[s]["steps"]) for i in range(args.maps)]
+    return sets, ctrls, agents_over
+
+
+def cmd_bench_pogema(args) -> int:
+    from services.cli import UsageError
+    from services.experiments.pogema import PogemaBenchError, pogema_table, run_pogema
+    from services.experiments.pogema_ref import load_pogema
+
+    pogema, why = load_pogema()
+    if pogema is None:
+        raise UsageError(f"pogema: {why}")
+    sets, ctrls, agents_over = _parse(args)
     try:
-        if args.workers == 1:
-            rows = [_job(j) for j in jobs]
-        else:
-            with ProcessPoolExecutor(args.workers) as ex:
-                rows = list(ex.map(_job, jobs, chunksize=4))
+        rows = run_pogema(sets, ctrls, args.maps, agents_over, args.workers)
     except PogemaBenchError as e:
         raise UsageError(str(e)) from None
-    table = []
-    for s in sets:
-        for n in agents_over or SETS[s]["agents"]:
-            for c in ctrls:
-                v = [r["avg_throughput"] for r in rows if (r["set"], r["agents"], r["controller"]) == (s, n, c)]
-                ms = [r["ms_per_agent_step"] for r in rows if (r["set"], r["agents"], r["controller"]) == (s, n, c)]
-                mean, lo, hi = bootstrap_ci(v)
-                pub = PUBLISHED.get((s, n))
-                table.append({"set": s, "agents": n, "controller": c, "maps": len(v), "avg_throughput": round(mean, 3),
-                              "ci95": [round(lo, 3), round(hi, 3)], "ms_per_agent_step": round(float(sum(ms) / len(ms)), 4),
-                              "published_rhcr": pub[0] if pub else None, "published_follower": pub[1] if pub else None})
+    table = pogema_table(rows, sets, ctrls, agents_over)
     out = {"pogema": pogema.__version__ if hasattr(pogema, "__version__") else "1.4.0", "maps_per_cell": args.maps,
            "rows": table}
     if args.out:

@@ -81,7 +81,7 @@ def bench_service(args) -> int:
     if args.ref_rounds > 0:
         # The reference, after the run (never beside it): a bare fan-out/fan-in round over as many
         # processes, one message of the run's observation size each.
-        from services.bench.fanout import bare_round
+        from services.experiments.fanout import bare_round
         from services.bus.keys import edge_partition
         from services.bus.schemas import encode_obs_batch
         from services.runner.batch import build_world

@@ -129,7 +129,7 @@ def run_bench(configs: list[tuple[str, int]], maps_dir: str | None, repeats: int
 
     pg, why = (None, "skipped (--no-pogema)")
     if pogema:
-        from services.bench.pogema_ref import load_pogema
+        from services.experiments.pogema_ref import load_pogema
 
         pg, why = load_pogema()
         if pg is not None:
@@ -142,7 +142,7 @@ def run_bench(configs: list[tuple[str, int]], maps_dir: str | None, repeats: int
         EnvConfig(agents=n, steps=steps, seed=seed, fov=fov).validate(grid)
         penv = None
         if pg is not None:
-            from services.bench.pogema_ref import make_env
+            from services.experiments.pogema_ref import make_env
 
             try:
                 penv = make_env(pg, grid, n, fov, seed, max_steps=steps + 10)
@@ -152,7 +152,7 @@ def run_bench(configs: list[tuple[str, int]], maps_dir: str | None, repeats: int
         for _ in range(repeats):
             ours.append(time_env(grid, n, steps, seed, fov))
             if penv is not None:
-                from services.bench.pogema_ref import time_random_steps
+                from services.experiments.pogema_ref import time_random_steps
 
                 try:
                     theirs.append(time_random_steps(penv, n, steps, seed))

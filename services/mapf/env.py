@@ -162,7 +162,7 @@ class LifelongEnv:
 
     def set_state(self, pos, goals, t: int | None = None) -> None:
         """Put the agents at ``pos`` with ``goals`` (flat cells), e.g. the state of another
-        simulator that steps them (``services.bench.pogema_bench``); the distance fields of
+        simulator that steps them (``services.experiments.pogema``); the distance fields of
         changed goals are refreshed, so :meth:`observe` sees exactly this state."""
         pos = np.asarray(pos, np.int64).reshape(-1)
         goals = np.asarray(goals, np.int64).reshape(-1)

@@ -27,6 +27,13 @@ from the map file.
 
 Reported per (set, N, controller): the mean ``avg_throughput`` over the maps (seeds) with a
 95 % bootstrap interval from 1,000 resamples, as pogema-benchmark's tables do.
+
+Runner: a POGEMA episode is not one of our run configs (POGEMA steps the world, not our batch
+runner), so the control plane's worker cannot run it and this bench does not go through the sweep
+store (:mod:`services.experiments.sweeps`): its episodes run on a process pool here
+(:func:`run_pogema`), and a rerun runs them all again. Moving it onto the store needs a second
+job kind in the control plane (the store's config model, its validator and the worker dispatching
+on the kind), which is the executor package's to add, not this library's.
 """
 from __future__ import annotations
 
@@ -34,7 +41,8 @@ import time
 
 import numpy as np
 
-from services.bench.pogema_ref import load_pogema
+from services.experiments.pogema_ref import load_pogema
+from services.experiments.stats import bootstrap_ci
 
 SETS = {
     "random": {"agents": (8, 16, 24, 32, 48, 64), "steps": 256},
@@ -42,6 +50,10 @@ SETS = {
     "warehouse": {"agents": (32, 64, 96, 128, 160, 192), "steps": 256},
 }
 CONTROLLERS = ("local-astar", "local-gru", "pibt")
+# Published means of avg_throughput (pogema-benchmark raw_data_LMAPF, 128 maps or seeds per cell;
+# ../shared/notes/learned_mapf.md): (set, N) -> (RHCR, Follower).
+PUBLISHED = {("random", 8): (0.63, 0.59), ("random", 32): (2.29, 1.80), ("random", 64): (3.82, 2.42),
+             ("mazes", 64): (2.59, 1.65), ("warehouse", 128): (3.49, 3.15), ("warehouse", 192): (1.57, 3.94)}
 
 
 class PogemaBenchError(ValueError):
@@ -145,10 +157,44 @@ def run_episode(map_str: str, agents: int, controller: str, seed: int, steps: in
             "ms_per_agent_step": 1e3 * wall / (int(steps) * int(agents))}
 
 
-def bootstrap_ci(values, resamples: int = 1000, seed: int = 0) -> tuple[float, float, float]:
-    """Mean and the 2.5 / 97.5 percentiles of the mean over ``resamples`` bootstrap resamples."""
-    v = np.asarray(values, np.float64)
-    rng = np.random.default_rng(seed)
-    means = v[rng.integers(0, len(v), (resamples, len(v)))].mean(axis=1)
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    return float(v.mean()), float(lo), float(hi)
+def pogema_cells(sets, controllers, agents=None) -> list[tuple[str, int, str]]:
+    """(set, N, controller) in report order; ``agents`` overrides every set's own N."""
+    return [(s, n, c) for s in sets for n in (agents or SETS[s]["agents"]) for c in controllers]
+
+
+def episode_job(job: tuple) -> dict:
+    """One POGEMA episode ``(set, map index, N, controller, steps)`` in a pool process (one thread)."""
+    from services.runner.threads import one_thread
+
+    one_thread()
+    name, index, agents, controller, steps = job
+    r = run_episode(set_map(name, index), agents, controller, seed=index, steps=steps)
+    return {"set": name, "map": index, "agents": agents, "controller": controller, **r}
+
+
+def run_pogema(sets, controllers, maps: int, agents=None, workers: int = 2) -> list[dict]:
+    """Every cell's ``maps`` episodes (maps or seeds 0..maps-1), on ``workers`` processes."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    jobs = [(s, i, n, c, SETS[s]["steps"]) for s, n, c in pogema_cells(sets, controllers, agents)
+            for i in range(maps)]
+    if workers == 1:
+        return [episode_job(j) for j in jobs]
+    with ProcessPoolExecutor(workers) as ex:
+        return list(ex.map(episode_job, jobs, chunksize=4))
+
+
+def pogema_table(rows: list[dict], sets, controllers, agents=None) -> list[dict]:
+    """Per (set, N, controller): mean avg_throughput, its 95 % bootstrap interval, ms per agent-step
+    and the published means beside it."""
+    table = []
+    for s, n, c in pogema_cells(sets, controllers, agents):
+        mine = [r for r in rows if (r["set"], r["agents"], r["controller"]) == (s, n, c)]
+        v = [r["avg_throughput"] for r in mine]
+        ms = [r["ms_per_agent_step"] for r in mine]
+        mean, lo, hi = bootstrap_ci(v)
+        pub = PUBLISHED.get((s, n))
+        table.append({"set": s, "agents": n, "controller": c, "maps": len(v), "avg_throughput": round(mean, 3),
+                      "ci95": [round(lo, 3), round(hi, 3)], "ms_per_agent_step": round(float(sum(ms) / len(ms)), 4),
+                      "published_rhcr": pub[0] if pub else None, "published_follower": pub[1] if pub else None})
+    return table

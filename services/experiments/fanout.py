@@ -7,7 +7,7 @@ callback (no decoding, no controller); the collector (a client, like the world) 
 answers. What a round costs here is what the bus and the OS charge for one step's fan-out and
 fan-in on this machine, before any emulator work.
 
-``python -m services.bench.fanout --echo ENDPOINT INDEX`` is the echo process.
+``python -m services.experiments.fanout --echo ENDPOINT INDEX`` is the echo process.
 """
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ def bare_round(processes: int, rounds: int = 200, period_s: float = 0.05, payloa
     procs = []
     try:
         for k in range(processes):
-            p = subprocess.Popen(["nice", "-n", str(EDGE_NICE), sys.executable, "-m", "services.bench.fanout", "--echo",
+            p = subprocess.Popen(["nice", "-n", str(EDGE_NICE), sys.executable, "-m", "services.experiments.fanout", "--echo",
                                   endpoint, str(k)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             edge_scheduling(p.pid)
             procs.append(p)
@@ -121,5 +121,5 @@ def bare_round(processes: int, rounds: int = 200, period_s: float = 0.05, payloa
 if __name__ == "__main__":
     if len(sys.argv) == 4 and sys.argv[1] == "--echo":
         sys.exit(_echo(sys.argv[2], int(sys.argv[3])))
-    print("usage: python -m services.bench.fanout --echo ENDPOINT INDEX", file=sys.stderr)
+    print("usage: python -m services.experiments.fanout --echo ENDPOINT INDEX", file=sys.stderr)
     sys.exit(2)
