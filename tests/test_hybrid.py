@@ -192,12 +192,13 @@ def test_bench_hybrid_names_a_missing_checkpoint(tmp_path):
     assert p.returncode == 2 and "gone.npz" in p.stderr and "Traceback" not in p.stderr
 
 
+@pytest.mark.timeout(600)  # 14 episodes, each a worker process of the store's queue
 def test_bench_hybrid_runs_resumes_and_reports_paired_verdicts(tmp_path):
     """A tiny real bench through the sweep store: every episode runs once, a rerun reads them all back."""
     argv = [sys.executable, "-m", "services.cli", "bench", "hybrid", "--maps", MAP, "--agents", "12", "--seeds", "2",
-            "--steps", "12", "--rch", "0,1", "--parts", "grid,ablation", "--workers", "1", "--json",
+            "--steps", "12", "--rch", "0,1", "--parts", "grid,ablation", "--workers", "2", "--json",
             "--data-dir", str(tmp_path / "store"), "--verbose"]
-    first = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    first = subprocess.run(argv, capture_output=True, text=True, timeout=540)
     assert first.returncode == 0, first.stderr
     import json
 
@@ -260,3 +261,26 @@ def test_a_resumed_cloud_training_logs_each_iteration_once_and_ends_where_a_stra
     a = cloud_net.load_npz(str(tmp_path / "straight" / "hybrid.npz")).state_dict()
     b = cloud_net.load_npz(str(tmp_path / "cut" / "hybrid.npz")).state_dict()
     assert all(torch_equal(a[k], b[k]) for k in a)
+
+
+def test_bench_hybrids_jobs_pack_into_sweeps_that_hold_exactly_those_cells():
+    """Every episode of the default bench is one cell of exactly one sweep, and no sweep holds another."""
+    import itertools
+    import json
+
+    from services.experiments.grids import BENCH_MAPS, hybrid_jobs
+    from services.experiments.hybrid import hybrid_sweeps, run_cell
+
+    jobs = hybrid_jobs(("grid", "ablation", "allocator", "timing"), BENCH_MAPS, (64, 128, 256),
+                       (0.0, 0.25, 0.5, 0.75, 1.0), list(range(10)), 128, None, 0.25, 1000.0)
+    ck = {"hybrid": "cloud_server/weights/hybrid.npz", "hybrid-snr": "cloud_server/weights/hybrid.npz",
+          "hybrid-noeem": "cloud_server/weights/hybrid-noeem.npz"}
+    sweeps = hybrid_sweeps(jobs, ck)
+    cells = []
+    for sw in sweeps:
+        axes = list(sw["grid"])
+        for values in itertools.product(*(sw["grid"][a] for a in axes)):
+            cells.append(json.dumps({**sw["base"], **dict(zip(axes, values))}, sort_keys=True))
+    assert len(cells) == len(jobs) == len(set(cells)) and len(sweeps) < 20
+    assert set(cells) == {json.dumps(run_cell(j), sort_keys=True) for j in jobs}
+    assert len({sw["name"] for sw in sweeps}) == len(sweeps)

@@ -116,7 +116,7 @@ def _result(cell: dict) -> dict:
 
 def stored_results(data_dir: Path, sweeps: list[dict]) -> dict[str, dict]:
     """Per run cell (frozen): the result of its completed cell in these sweeps."""
-    have = stored_cells(Path(data_dir), "bench-hybrid/", summary=True)
+    have = stored_cells(Path(data_dir), "bench-hybrid/", summary=True, names={sw["name"] for sw in sweeps})
     out = {}
     for sw in sweeps:
         fields = set(sw["grid"]) | set(sw["base"])

@@ -94,9 +94,11 @@ def _complete(settings, sid: str, n: int) -> bool:
         store.close()
 
 
-def stored_cells(data_dir: Path, prefix: str, summary: bool = False) -> dict[str, list[dict]]:
-    """Per sweep name starting with ``prefix``: its cells (``id``, ``status``, ``config``, ``tnct``
-    and, with ``summary``, the run's stored summary). The newest sweep of a name wins."""
+def stored_cells(data_dir: Path, prefix: str, summary: bool = False,
+                 names: set[str] | None = None) -> dict[str, list[dict]]:
+    """Per sweep name starting with ``prefix`` (and in ``names``, if given): its cells (``id``,
+    ``status``, ``config``, ``tnct`` and, with ``summary``, the run's stored summary). The newest
+    sweep of a name wins."""
     from services.control_plane.store import Store
 
     out: dict[str, list[dict]] = {}
@@ -107,7 +109,7 @@ def stored_cells(data_dir: Path, prefix: str, summary: bool = False) -> dict[str
         items, _ = store.list_sweeps(limit=10_000)
         for s in items:
             name = s.get("name") or ""
-            if not name.startswith(prefix) or name in out:
+            if not name.startswith(prefix) or name in out or (names is not None and name not in names):
                 continue
             cells = store.sweep_cells(s["id"])
             if summary:
