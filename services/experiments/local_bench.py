@@ -17,11 +17,9 @@ import time
 
 import numpy as np
 
-# The one mean-and-interval and paired-difference rule; it moves to services.experiments.stats with the
-# planner benches (the one import of the CLI outside it, named in pyproject.toml's contracts until then).
-from services.cli.bench_planners import mean_ci95, paired_diff
+from services.experiments.grids import BENCH_MAPS
+from services.experiments.stats import mean_ci95, paired_diff
 
-BENCH_MAPS = ("random-32-32-20", "random-64-64-20", "maze-32-32-4", "den312d")
 CONTROLLERS = ("local-gru", "local-astar", "astar-plain", "local-gru-noil")
 
 
