@@ -17,6 +17,8 @@ $(STAMP): pyproject.toml Makefile tools/mcap-ts/package-lock.json
 	# The benchmark reference, POGEMA 1.4.0, pins numpy<=1.26 and pydantic 1; it runs fine on
 	# numpy 2 and pydantic.v1 (see services/bench/pogema_ref.py), so it is installed without its pins.
 	$(PY) -m pip install -q --no-deps pogema==1.4.0 gymnasium==0.28.1 jax-jumpy==1.0.0 farama-notifications cloudpickle
+	# The PettingZoo API of services/envs: 1.24.3 is the last release that runs on that gymnasium 0.28.1.
+	$(PY) -m pip install -q --no-deps pettingzoo==1.24.3
 	# pogema-toolbox 0.1.1: only its map generators are used (cdc bench pogema); its pins (pydantic 1,
 	# wandb, dask, ...) are for the parts we do not import, so it too goes without them.
 	$(PY) -m pip install -q --no-deps pogema-toolbox==0.1.1 PyYAML

@@ -66,11 +66,13 @@ class BatchRun:
     the default shares the env's, which changes no result).
     """
 
-    def __init__(self, cfg: RunConfig, cloud=None, own_cloud_tables: bool = False):
+    def __init__(self, cfg: RunConfig, cloud=None, own_cloud_tables: bool = False, edge=None):
         self.cfg = cfg.validate()
         self.grid, self.env = build_world(cfg)
         spec = CONTROLLERS[cfg.controller]
-        self.edge = CONTROLLERS[cfg.edge_controller].make_edge()  # --local, else the controller's own
+        # --local, else the controller's own; ``edge``: an instance to seat instead (services.envs seats
+        # an external policy's stand-in there and drives the step through exchange() and apply())
+        self.edge = CONTROLLERS[cfg.edge_controller].make_edge() if edge is None else edge
         self.edge.reset(self.grid, np.arange(cfg.agents), self.env.cache, cfg.seed)
         self.link = None
         if spec.cloud is not None or cloud is not None:
@@ -92,18 +94,29 @@ class BatchRun:
         return self.env.done
 
     def step(self) -> StepRecord:
-        env = self.env
         t0 = time.perf_counter()
-        obs = env.observe()
+        obs = self.env.observe()
         logits = self.edge.act(obs)
-        link_step = None
-        if self.link is not None:
-            link_step = self.link.step(obs, logits, hidden=edge_core.d2d_hidden(self.edge, obs))
+        link_step = self.exchange(obs, logits)
+        if link_step is not None:
             logits = link_step.final_logits
         actions = edge_core.select(self.cfg.seed, obs, logits, self.edge.sample)  # the edge process's rule
+        return self.apply(obs, actions, link_step, t0)
+
+    def exchange(self, obs, logits: np.ndarray):
+        """The step's radio and cloud part (UL grants, UL FBL, cloud plan, DL grants, DL FBL) after
+        the edge controller's ``logits``: the LinkStep, or None without a cloud side."""
+        if self.link is None:
+            return None
+        return self.link.step(obs, logits, hidden=edge_core.d2d_hidden(self.edge, obs))
+
+    def apply(self, obs, actions: np.ndarray, link_step=None, t0: float | None = None) -> StepRecord:
+        """Execute ``actions`` (the step's moves, chosen on ``obs``) in the world, then record the step."""
+        env = self.env
         info = env.step(actions)
+        wall = time.perf_counter() - t0 if t0 is not None else 0.0
         rec = StepRecord(info.t, info, env.pos.copy(), env.goals.copy(), env.episode.completed, link_step,
-                         {"step": time.perf_counter() - t0}, obs, actions)
+                         {"step": wall}, obs, actions)
         self.metrics.add(rec)
         if self.recorder is not None:
             self.recorder.step(rec)

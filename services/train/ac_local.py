@@ -41,21 +41,8 @@ from services.learn.local_net import LocalNet, NetConfig, count, export_npz, loa
 from services.mapf import rng as streams
 from services.mapf.env import EnvConfig, LifelongEnv
 from services.mapf.heuristics import DistanceCache
-from services.mapf.kernel import EV_EDGE, EV_VERTEX, EV_WALL, WAIT_GOAL
 from services.train.common import Cell, Expert, Log, evaluate, parse_cells, seed_everything
-
-
-@dataclass
-class RewardConfig:
-    """The paper's reward table (module doc), shared by the local and the cloud stage."""
-
-    r_goal: float = 100.0
-    c_step: float = 0.1
-    c_fail: float = 10.0
-    c_wait: float = 1.0
-    alpha_d: float = 1.0
-    c_comm: float = 0.0
-    reward_scale: float = 0.01
+from services.train.rewards import RewardConfig, displacement, step_rewards  # noqa: F401  (re-exported: cloud.py)
 
 
 @dataclass
@@ -91,22 +78,6 @@ class ACConfig(RewardConfig):
     out: str = "runs/train/local-ac"
     resume: bool = False
     tau_ms: float = 20.0
-
-
-def displacement(pos0: np.ndarray, pos1: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
-    return pos1 // width - pos0 // width, pos1 % width - pos0 % width
-
-
-def step_rewards(cfg: RewardConfig, obs, info, pos0: np.ndarray, pos1: np.ndarray, width: int) -> np.ndarray:
-    r = np.full(len(pos0), -cfg.c_step, np.float32)
-    r += cfg.r_goal * info.completed
-    r -= cfg.c_fail * ((info.events & (EV_WALL | EV_VERTEX | EV_EDGE)) != 0)
-    r -= cfg.c_wait * (~info.moved & (info.wait != WAIT_GOAL))
-    dr, dc = displacement(pos0, pos1, width)
-    c = obs.fov.shape[-1] // 2
-    r += cfg.alpha_d * obs.fov[np.arange(len(r)), 2, c + dr, c + dc] * (obs.fov.shape[-1] - 1)
-    r -= cfg.c_comm  # a local policy has no exchange: c~ = 0 every step
-    return r
 
 
 def gae(r: np.ndarray, v: np.ndarray, v_next: np.ndarray, gamma: float, lam: float) -> np.ndarray:
