@@ -121,3 +121,11 @@ def test_bad_config_is_a_one_line_error():
     core = EpisodeCore(SMALL)
     with pytest.raises(ConfigError, match="seed"):
         core.reset(seed=-1)
+
+
+def test_env_bench_steps_at_least_half_the_batch_runners_rate_at_n64():
+    from services.envs.bench import bench_env
+
+    row = bench_env("gen:random:32x32:0.2:seed=1", agents=64, steps=32, repeats=3)
+    assert row["tnct"]["batch"] == row["tnct"]["pettingzoo"] == row["tnct"]["vector"]
+    assert row["ratio_pettingzoo"] >= 0.5 and row["ratio_vector"] >= 0.5, row

@@ -16,11 +16,12 @@ FAMILIES = [
     ("services.cli.bench_hybrid", "add_bench_hybrid"),
     ("services.cli.bench_sweep", "add_bench_sweep"),
     ("services.cli.bench_pogema", "add_bench_pogema"),
+    ("services.cli.bench_env", "add_bench_env"),
 ]
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks (sim, radio, pibt, odrm, service, api, local, hybrid, sweep, pogema)")
+    p = sub.add_parser("bench", help="benchmarks (sim, radio, pibt, odrm, service, api, local, hybrid, sweep, pogema, env)")
     bsub = p.add_subparsers(dest="bench", metavar="BENCH")
     bsub.required = True
     for mod, fn in FAMILIES:  # every family exists: a missing module or function is an error
