@@ -118,6 +118,8 @@ def test_rewards_are_the_paper_table_and_the_comm_term_uses_the_exchange():
 def test_bad_config_is_a_one_line_error():
     with pytest.raises(ConfigError, match="local"):
         EpisodeCore(dataclasses.replace(SMALL, local="local-astar"))
+    with pytest.raises(ConfigError, match="^controller: hybrid's cloud reads the hidden states"):
+        EpisodeCore(dataclasses.replace(SMALL, controller="hybrid"))
     core = EpisodeCore(SMALL)
     with pytest.raises(ConfigError, match="seed"):
         core.reset(seed=-1)

@@ -12,7 +12,8 @@ The radio and cloud part is ``BatchRun.exchange`` (``CloudLink``: the channel em
 FBL draws and DL grants, the cloud controller ``config.controller``'s plan) and the world part is
 ``BatchRun.apply``: the same calls in the same order with the same seeded streams as ``cdc run``, so
 replaying a batch run's actions reproduces it exactly (tests/test_envs.py). The policy has no
-recurrent state to upload, so the UL carries positions only (``hidden_dim`` 0).
+recurrent state to upload, so the UL carries positions only (``hidden_dim`` 0), and a cloud controller
+that reads uploaded hidden states (``hybrid*``) is refused with a one-line error.
 
 Everything here works on all robots at once (arrays of N rows); the wrappers in this package only
 repackage those arrays.
@@ -35,11 +36,13 @@ import time
 
 import numpy as np
 
+from edge_agent import core as edge_core
 from services.mapf.controller import Observation
 from services.mapf.grid import ACTIONS, ConfigError
 from services.mapf.maps import resolve_map
 from services.runner.batch import BatchRun, StepRecord
 from services.runner.config import RunConfig
+from services.runner.controllers import CONTROLLERS
 from services.train.rewards import RewardConfig, step_rewards
 
 N_ACTIONS = len(ACTIONS)
@@ -100,6 +103,13 @@ class EpisodeCore:
         if config.mode != "batch" or config.record:
             raise ConfigError("mode: the environment steps a batch episode (mode batch, no record)")
         self.config = config.validate()
+        spec = CONTROLLERS[config.controller]
+        if spec.cloud is not None:
+            own_edge = spec.make_edge()
+            if edge_core.hidden_dim(own_edge):
+                raise ConfigError(f"controller: {config.controller}'s cloud reads the hidden states its on-board "
+                                  f"{own_edge.name} uploads, and the environment's policy has none "
+                                  f"(use a cloud controller without them, e.g. pibt, odrm-astar, reserve-astar)")
         self.rewards_cfg = rewards or RewardConfig()
         self.n = int(config.agents)
         self.fov = int(config.fov)
