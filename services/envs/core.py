@@ -100,8 +100,10 @@ class EpisodeCore:
     def __init__(self, config: RunConfig, rewards: RewardConfig | None = None):
         if config.local is not None:
             raise ConfigError("local: the environment's policy is the on-board controller; leave local unset")
-        if config.mode != "batch" or config.record:
-            raise ConfigError("mode: the environment steps a batch episode (mode batch, no record)")
+        if config.mode != "batch":
+            raise ConfigError(f"mode: the environment steps a batch episode, got mode {config.mode!r}")
+        if config.record:
+            raise ConfigError("record: the environment does not record (run the replayed moves with cdc run --record)")
         self.config = config.validate()
         spec = CONTROLLERS[config.controller]
         if spec.cloud is not None:
