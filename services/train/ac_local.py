@@ -6,31 +6,29 @@ with GAE(beta, lambda), a value loss whose bootstrap targets come from a delayed
 (a Polyak copy of encoder, GRU and value head that gets no gradient), and an auxiliary BC term
 (the expert's action at the states the policy visits) annealed to zero.
 
-Each iteration::
+Each iteration, as :func:`train` reads top to bottom::
 
     rollout: `rollout` steps of `envs` lifelong envs at once (one batched forward per step),
              stochastic kernel on, actions sampled from the masked softmax
     rewards: +r_goal on a goal, -c_step, -c_fail per wall/vertex/edge failure,
              -c_wait for a wait away from the goal, +alpha_d * (d_t - d_t+1), -c_comm * (1 - c~)
+             (``rl.step_rewards``, shared with the cloud stage)
     targets: GAE with the online values (advantages) and with the target network (returns)
     update:  `epochs` passes over the rollout, recomputed from its first hidden state; the policy
              term is clipped at `clip` (a PPO-style trust region keeps the fine-tuning stable)
+    evaluate: every `eval_every` iterations, TNCT through the product's batch runner; the export,
+             its snapshot and ``state.pt`` (``resume`` continues from it)
     curriculum: cells with N <= a bound that grows from the smallest N to the largest over
              the first `curriculum_frac` of the iterations
 
-Reward choices the paper leaves open: ``alpha_d = 1`` with the distance measured along the grid
-(the BFS distance, read from the guide channel: Manhattan distance rewards walking into a dead end
-of a maze that points at the goal); ``c_comm = 0`` here, since a local policy never communicates
-and a constant penalty changes no gradient (the cloud stage uses it). Rewards are scaled by
-``reward_scale`` for the value regression.
+The reward choices the paper leaves open are stated at ``rl.RewardConfig``; rewards, GAE, the PPO
+loss and checkpointing are ``rl.py``'s, shared with the cloud stage.
 """
 from __future__ import annotations
 
 import copy
-import json
-import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -41,21 +39,9 @@ from services.learn.local_net import LocalNet, NetConfig, count, export_npz, loa
 from services.mapf import rng as streams
 from services.mapf.env import EnvConfig, LifelongEnv
 from services.mapf.heuristics import DistanceCache
-from services.mapf.kernel import EV_EDGE, EV_VERTEX, EV_WALL, WAIT_GOAL
-from services.train.common import Cell, Expert, Log, evaluate, parse_cells, seed_everything
-
-
-@dataclass
-class RewardConfig:
-    """The paper's reward table (module doc), shared by the local and the cloud stage."""
-
-    r_goal: float = 100.0
-    c_step: float = 0.1
-    c_fail: float = 10.0
-    c_wait: float = 1.0
-    alpha_d: float = 1.0
-    c_comm: float = 0.0
-    reward_scale: float = 0.01
+from services.train.common import Cell, Expert, Log, evaluate, parse_cells, parse_eval_cells, start_run
+from services.train.rl import (RewardConfig, anneal, gae, gradient_step, keep_snapshot, load_state, policy_terms,
+                               save_state, step_rewards, weighted_nll)
 
 
 @dataclass
@@ -93,36 +79,6 @@ class ACConfig(RewardConfig):
     tau_ms: float = 20.0
 
 
-def displacement(pos0: np.ndarray, pos1: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
-    return pos1 // width - pos0 // width, pos1 % width - pos0 % width
-
-
-def step_rewards(cfg: RewardConfig, obs, info, pos0: np.ndarray, pos1: np.ndarray, width: int) -> np.ndarray:
-    r = np.full(len(pos0), -cfg.c_step, np.float32)
-    r += cfg.r_goal * info.completed
-    r -= cfg.c_fail * ((info.events & (EV_WALL | EV_VERTEX | EV_EDGE)) != 0)
-    r -= cfg.c_wait * (~info.moved & (info.wait != WAIT_GOAL))
-    dr, dc = displacement(pos0, pos1, width)
-    c = obs.fov.shape[-1] // 2
-    r += cfg.alpha_d * obs.fov[np.arange(len(r)), 2, c + dr, c + dc] * (obs.fov.shape[-1] - 1)
-    r -= cfg.c_comm  # a local policy has no exchange: c~ = 0 every step
-    return r
-
-
-def gae(r: np.ndarray, v: np.ndarray, v_next: np.ndarray, gamma: float, lam: float) -> np.ndarray:
-    """Generalised advantage estimates for (T, A) rewards and values, bootstrapped by v_next (A,).
-    The lifelong episode never terminates inside a rollout (a horizon cut is bootstrapped)."""
-    t_len = r.shape[0]
-    adv = np.zeros_like(r)
-    last = np.zeros(r.shape[1], np.float32)
-    for t in reversed(range(t_len)):
-        nv = v_next if t == t_len - 1 else v[t + 1]
-        delta = r[t] + gamma * nv - v[t]
-        last = delta + gamma * lam * last
-        adv[t] = last
-    return adv
-
-
 class Envs:
     """``envs`` lifelong episodes stepped together; agents of all envs concatenated."""
 
@@ -153,17 +109,8 @@ def cat(obs_list, name):
     return np.concatenate([getattr(o, name) for o in obs_list])
 
 
-def train(cfg: ACConfig, progress: bool = True) -> dict:
-    from tqdm import tqdm
-
-    if cfg.steps % cfg.rollout:
-        raise ValueError(f"steps: must be a multiple of rollout ({cfg.rollout}), got {cfg.steps}")
-    seed_everything(cfg.seed, cfg.threads)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
-    cells = parse_cells(cfg.maps, cfg.agents)
-    eval_cells = [Cell(s.split("/")[0], int(s.split("/")[1])) for s in cfg.eval_cells]
+def make_nets(cfg: ACConfig) -> tuple[LocalNet, LocalNet]:
+    """The policy (from ``init``, or a uniform policy from scratch) and its delayed target copy."""
     net = load_npz(cfg.init) if cfg.init else LocalNet(NetConfig())
     if not cfg.init:
         nn.init.zeros_(net.pi.weight)  # a uniform policy at the start
@@ -172,131 +119,176 @@ def train(cfg: ACConfig, progress: bool = True) -> dict:
     target = copy.deepcopy(net)
     for p in target.parameters():
         p.requires_grad_(False)
+    return net, target
+
+
+def new_episode(cfg: ACConfig, cells: list[Cell], rng: np.random.Generator, it: int, net: LocalNet,
+                target: LocalNet) -> tuple[Envs, torch.Tensor, torch.Tensor]:
+    """The next episode's envs, on the cells the curriculum allows at iteration ``it``, and zero
+    hidden states for the policy and the target network."""
+    n_lo, n_hi = min(cfg.agents), max(cfg.agents)
+    frac = min(1.0, it / max(1.0, cfg.curriculum_frac * cfg.iterations))
+    n_max = int(round(n_lo + frac * (n_hi - n_lo)))
+    envs = Envs(cfg, cells, rng, it // (cfg.steps // cfg.rollout), n_max)
+    a_total = int(envs.bounds[-1])
+    return envs, net.zero_state(a_total), target.zero_state(a_total)
+
+
+@dataclass
+class Rollout:
+    """``rollout`` steps of every agent: observations as tensors (T, A, ...), the rest (T, A)."""
+
+    data: dict[str, torch.Tensor]  # fov, goal_vec, coords, mask
+    action: np.ndarray
+    logp: np.ndarray  # log pi_old(action)
+    value: np.ndarray
+    reward: np.ndarray  # x reward_scale
+    label: np.ndarray  # the expert's action (zeros without the BC term)
+    completed: int
+    h: torch.Tensor  # the policy's hidden state after the last step
+    next_obs: list[torch.Tensor]  # fov, goal_vec, coords after the last step
+
+
+def rollout(cfg: ACConfig, net: LocalNet, envs: Envs, h: torch.Tensor, rng: np.random.Generator) -> Rollout:
+    """Steps the envs ``rollout`` times: one batched forward per step, actions sampled from the
+    masked softmax, the expert's labels and the rewards of every agent."""
+    buf = {k: [] for k in ("fov", "goal_vec", "coords", "mask", "action", "logp", "value", "reward", "label")}
+    completed = 0
+    for _ in range(cfg.rollout):
+        ol = envs.observe()
+        fov, gv, co, mask = (cat(ol, k) for k in ("fov", "goal_vec", "coords", "mask"))
+        with torch.no_grad():
+            logits, value, h = net.step(torch.from_numpy(fov), torch.from_numpy(gv), torch.from_numpy(co), h)
+            logp_all = torch.log_softmax(masked_logits(logits, torch.from_numpy(mask)), -1)
+        p = logp_all.exp().numpy()
+        act = np.minimum((p.cumsum(1) < rng.random((len(p), 1))).sum(1), 4)
+        labels = np.zeros(len(act), np.int64)
+        rew = np.empty(len(act), np.float32)
+        for k, (env, o) in enumerate(zip(envs.envs, ol)):
+            a, b = envs.bounds[k], envs.bounds[k + 1]
+            if envs.experts[k] is not None:
+                labels[a:b] = envs.experts[k].actions(env.t, o)
+            pos0 = env.pos.copy()
+            info = env.step(act[a:b])
+            rew[a:b] = step_rewards(cfg, o, info, pos0, env.pos, env.grid.width)
+            completed += int(info.completed.sum())
+        for k, v in (("fov", fov), ("goal_vec", gv), ("coords", co), ("mask", mask), ("action", act),
+                     ("logp", logp_all.numpy()[np.arange(len(act)), act]), ("value", value.numpy()),
+                     ("reward", rew * cfg.reward_scale), ("label", labels)):
+            buf[k].append(v)
+    ol = envs.observe()
+    return Rollout({k: torch.from_numpy(np.stack(buf[k])) for k in ("fov", "goal_vec", "coords", "mask")},
+                   *(np.stack(buf[k]) for k in ("action", "logp", "value", "reward", "label")), completed, h,
+                   [torch.from_numpy(cat(ol, k)) for k in ("fov", "goal_vec", "coords")])
+
+
+def targets(cfg: ACConfig, net: LocalNet, target: LocalNet, ro: Rollout,
+            h0_tgt: torch.Tensor) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
+    """(advantages: GAE on the online values; returns: GAE on the target network's values plus
+    those values; the target network's hidden state after the rollout)."""
+    d = ro.data
+    with torch.no_grad():
+        _, v_next, _ = net.step(*ro.next_obs, ro.h)
+        _, v_tgt, h_tgt = target.unroll(d["fov"], d["goal_vec"], d["coords"], h0_tgt)
+        _, v_tgt_next, _ = target.step(*ro.next_obs, h_tgt)
+    adv = gae(ro.reward, ro.value, v_next.numpy(), cfg.gamma, cfg.lam)
+    ret = gae(ro.reward, v_tgt.numpy(), v_tgt_next.numpy(), cfg.gamma, cfg.lam) + v_tgt.numpy()
+    return adv, ret, h_tgt
+
+
+def update(cfg: ACConfig, net: LocalNet, opt, ro: Rollout, h0: torch.Tensor, adv: np.ndarray, ret: np.ndarray,
+           bc_w: float) -> np.ndarray:
+    """``epochs`` passes over the rollout, unrolled from its first hidden state ``h0``: clipped
+    policy gradient + value regression - entropy (+ the annealed BC term). Returns the mean
+    (pg, value loss, entropy, bc) over the passes."""
+    d = ro.data
+    adv_t = torch.from_numpy((adv - adv.mean()) / (adv.std() + 1e-8))
+    ret_t = torch.from_numpy(ret.astype(np.float32))
+    act_t, logp_old, label_t = (torch.from_numpy(v) for v in (ro.action, ro.logp, ro.label))
+    informative = (d["mask"].sum(-1) >= 2).float()
+    stats = []
+    for _ in range(cfg.epochs):
+        logits, values, _ = net.unroll(d["fov"], d["goal_vec"], d["coords"], h0)
+        logp_all = torch.log_softmax(masked_logits(logits, d["mask"]), -1)
+        # the entropy counts the actions with p > 0: the illegal ones are at -inf
+        pg, ent = policy_terms(logp_all, act_t, logp_old, adv_t, cfg.clip, logp_all.exp() > 0)
+        v_loss = ((values - ret_t) ** 2).mean()
+        loss = pg + cfg.value_coef * v_loss - cfg.entropy * ent
+        bc = torch.zeros(())
+        if bc_w > 0:
+            bc = weighted_nll(logp_all, label_t, informative)
+            loss = loss + bc_w * bc
+        gradient_step(opt, net, loss, cfg.grad_clip)
+        stats.append((pg.item(), v_loss.item(), ent.item(), bc.item()))
+    return np.mean(stats, axis=0)
+
+
+def carry_over(cfg: ACConfig, net: LocalNet, target: LocalNet, ro: Rollout, h0: torch.Tensor) -> torch.Tensor:
+    """The hidden state for the next rollout, from the updated network recomputed over this one;
+    the target network moves ``target_tau`` of the way to the policy (Polyak)."""
+    with torch.no_grad():
+        _, _, h = net.unroll(ro.data["fov"], ro.data["goal_vec"], ro.data["coords"], h0)
+        for pt, po in zip(target.parameters(), net.parameters()):
+            pt.mul_(1 - cfg.target_tau).add_(po, alpha=cfg.target_tau)
+    return h
+
+
+def evaluate_export(cfg: ACConfig, net: LocalNet, out: Path, eval_cells: list[Cell], it: int, row: dict,
+                    best: float) -> float:
+    """Exports ``local-gru.npz``, adds its evaluation TNCT to ``row``, keeps the snapshot and the
+    best export; returns the best score."""
+    path = out / "local-gru.npz"
+    export_npz(net, str(path), meta={"stage": "ac", "seed": cfg.seed, "init": cfg.init, "iteration": it,
+                                      "wall_s": row["wall_s"]})
+    ev = evaluate(str(path), eval_cells, list(cfg.eval_seeds), cfg.maps_dir, 128)
+    row.update({f"eval/{k}": v for k, v in ev.items()})
+    score = float(np.mean(list(ev.values()))) if ev else float("-inf")
+    return keep_snapshot(path, out, it, score, best, "local-gru-best.npz")
+
+
+def train(cfg: ACConfig, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    if cfg.steps % cfg.rollout:
+        raise ValueError(f"steps: must be a multiple of rollout ({cfg.rollout}), got {cfg.steps}")
+    out = start_run(cfg)
+    cells, eval_cells = parse_cells(cfg.maps, cfg.agents), parse_eval_cells(cfg.eval_cells)
+    net, target = make_nets(cfg)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     rng = np.random.default_rng([cfg.seed, streams.TRAIN_AC])
     log = Log(out, cfg.resume)
-    start = agent_steps = 0
-    best_resumed = float("-inf")
-    state_path = out / "state.pt"
+    state_path, modules = out / "state.pt", {"net": net, "target": target, "opt": opt}
+    start, agent_steps, best = 0, 0, float("-inf")
     if cfg.resume and state_path.exists():
-        st = torch.load(state_path, weights_only=False)
-        net.load_state_dict(st["net"])
-        target.load_state_dict(st["target"])
-        opt.load_state_dict(st["opt"])
-        rng.bit_generator.state = st["rng"]
-        torch.set_rng_state(st["torch_rng"])
-        start = st["iteration"] + 1
-        agent_steps = st.get("agent_steps", 0)
-        best_resumed = st.get("best", float("-inf"))
+        st = load_state(state_path, rng, modules)
+        start, agent_steps, best = st["iteration"] + 1, st.get("agent_steps", 0), st.get("best", float("-inf"))
         log.keep_before(start)
         print(f"resumed at iteration {start}")
-    n_lo, n_hi = min(cfg.agents), max(cfg.agents)
-    per_episode = cfg.steps // cfg.rollout
     t_start = time.perf_counter()
     bar = tqdm(total=cfg.iterations, initial=start, desc="ac", disable=not progress)
     result: dict = {}
     envs = h = h_tgt = None
-    best = best_resumed
     for it in range(start, cfg.iterations):
         if envs is None or envs.done:
-            frac = min(1.0, it / max(1.0, cfg.curriculum_frac * cfg.iterations))
-            n_max = int(round(n_lo + frac * (n_hi - n_lo)))
-            envs = Envs(cfg, cells, rng, it // per_episode, n_max)
-            a_total = int(envs.bounds[-1])
-            h, h_tgt = net.zero_state(a_total), target.zero_state(a_total)
-        bc_w = cfg.bc_coef * max(0.0, 1.0 - it / max(1.0, cfg.bc_anneal_frac * cfg.iterations)) if cfg.init else 0.0
+            envs, h, h_tgt = new_episode(cfg, cells, rng, it, net, target)
+        bc_w = anneal(cfg.bc_coef, it, cfg.bc_anneal_frac, cfg.iterations) if cfg.init else 0.0
         # ---------------------------------------------------------------- rollout
         h0, h0_tgt = h.clone(), h_tgt.clone()
-        buf = {k: [] for k in ("fov", "goal_vec", "coords", "mask", "action", "logp", "value", "reward", "label")}
-        completed = 0
-        for _ in range(cfg.rollout):
-            ol = envs.observe()
-            fov, gv, co, mask = (cat(ol, k) for k in ("fov", "goal_vec", "coords", "mask"))
-            with torch.no_grad():
-                logits, value, h = net.step(torch.from_numpy(fov), torch.from_numpy(gv), torch.from_numpy(co), h)
-                logp_all = torch.log_softmax(masked_logits(logits, torch.from_numpy(mask)), -1)
-            p = logp_all.exp().numpy()
-            act = np.minimum((p.cumsum(1) < rng.random((len(p), 1))).sum(1), 4)
-            labels = np.zeros(len(act), np.int64)
-            rew = np.empty(len(act), np.float32)
-            for k, (env, o) in enumerate(zip(envs.envs, ol)):
-                a, b = envs.bounds[k], envs.bounds[k + 1]
-                if envs.experts[k] is not None:
-                    labels[a:b] = envs.experts[k].actions(env.t, o)
-                pos0 = env.pos.copy()
-                info = env.step(act[a:b])
-                rew[a:b] = step_rewards(cfg, o, info, pos0, env.pos, env.grid.width)
-                completed += int(info.completed.sum())
-            for k, v in (("fov", fov), ("goal_vec", gv), ("coords", co), ("mask", mask), ("action", act),
-                         ("logp", logp_all.numpy()[np.arange(len(act)), act]), ("value", value.numpy()),
-                         ("reward", rew * cfg.reward_scale), ("label", labels)):
-                buf[k].append(v)
-        ol = envs.observe()
-        with torch.no_grad():
-            nxt = [torch.from_numpy(cat(ol, k)) for k in ("fov", "goal_vec", "coords")]
-            _, v_next, _ = net.step(*nxt, h)
-            data = {k: torch.from_numpy(np.stack(buf[k])) for k in ("fov", "goal_vec", "coords", "mask")}
-            _, v_tgt, h_tgt_new = target.unroll(data["fov"], data["goal_vec"], data["coords"], h0_tgt)
-            _, v_tgt_next, _ = target.step(*nxt, h_tgt_new)
-        rew = np.stack(buf["reward"])
-        adv = gae(rew, np.stack(buf["value"]), v_next.numpy(), cfg.gamma, cfg.lam)
-        ret = gae(rew, v_tgt.numpy(), v_tgt_next.numpy(), cfg.gamma, cfg.lam) + v_tgt.numpy()
-        h_tgt = h_tgt_new
-        adv_t = torch.from_numpy((adv - adv.mean()) / (adv.std() + 1e-8))
-        ret_t = torch.from_numpy(ret.astype(np.float32))
-        act_t = torch.from_numpy(np.stack(buf["action"]))
-        logp_old = torch.from_numpy(np.stack(buf["logp"]))
-        label_t = torch.from_numpy(np.stack(buf["label"]))
-        informative = (data["mask"].sum(-1) >= 2).float()
+        ro = rollout(cfg, net, envs, h, rng)
+        adv, ret, h_tgt = targets(cfg, net, target, ro, h0_tgt)
         # ---------------------------------------------------------------- update
-        stats = []
-        for _ in range(cfg.epochs):
-            logits, values, _ = net.unroll(data["fov"], data["goal_vec"], data["coords"], h0)
-            logp_all = torch.log_softmax(masked_logits(logits, data["mask"]), -1)
-            logp = logp_all.gather(-1, act_t.unsqueeze(-1)).squeeze(-1)
-            ratio = torch.exp(logp - logp_old)
-            pg = -torch.min(ratio * adv_t, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv_t).mean()
-            probs = logp_all.exp()
-            ent = -(probs * torch.where(probs > 0, logp_all, torch.zeros_like(logp_all))).sum(-1).mean()
-            v_loss = ((values - ret_t) ** 2).mean()
-            loss = pg + cfg.value_coef * v_loss - cfg.entropy * ent
-            bc = torch.zeros(())
-            if bc_w > 0:
-                nll = -logp_all.gather(-1, label_t.unsqueeze(-1)).squeeze(-1)
-                bc = (nll * informative).sum() / informative.sum().clamp_min(1)
-                loss = loss + bc_w * bc
-            opt.zero_grad()
-            loss.backward()
-            nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-            opt.step()
-            stats.append((pg.item(), v_loss.item(), ent.item(), bc.item()))
-        # Hidden state for the next rollout from the updated network, recomputed over this rollout.
-        with torch.no_grad():
-            _, _, h = net.unroll(data["fov"], data["goal_vec"], data["coords"], h0)
-            for pt, po in zip(target.parameters(), net.parameters()):
-                pt.mul_(1 - cfg.target_tau).add_(po, alpha=cfg.target_tau)
-        s = np.mean(stats, axis=0)
+        s = update(cfg, net, opt, ro, h0, adv, ret, bc_w)
+        h = carry_over(cfg, net, target, ro, h0)
+        # ---------------------------------------------------------------- evaluate, checkpoint, log
         agent_steps += cfg.rollout * int(envs.bounds[-1])
         row = {"iteration": it, "agent_steps": agent_steps, "agents": int(envs.bounds[-1]),
-               "cells": ";".join(f"{c.map}/{c.agents}" for c in envs.cells), "completed": completed,
-               "reward": float(rew.mean() / cfg.reward_scale), "pg": s[0], "value_loss": s[1], "entropy": s[2],
+               "cells": ";".join(f"{c.map}/{c.agents}" for c in envs.cells), "completed": ro.completed,
+               "reward": float(ro.reward.mean() / cfg.reward_scale), "pg": s[0], "value_loss": s[1], "entropy": s[2],
                "bc": s[3], "bc_weight": bc_w, "wall_s": round(time.perf_counter() - t_start, 1)}
         last = it == cfg.iterations - 1 or (time.perf_counter() - t_start) > cfg.wall_budget_s
         if (it + 1) % cfg.eval_every == 0 or last:
-            path = out / "local-gru.npz"
-            export_npz(net, str(path), meta={"stage": "ac", "seed": cfg.seed, "init": cfg.init, "iteration": it,
-                                              "wall_s": row["wall_s"]})
-            ev = evaluate(str(path), eval_cells, list(cfg.eval_seeds), cfg.maps_dir, 128)
-            row.update({f"eval/{k}": v for k, v in ev.items()})
-            (out / "snap").mkdir(exist_ok=True)
-            shutil.copyfile(path, out / "snap" / f"it{it}.npz")  # every evaluated export, for model selection
-            score = float(np.mean(list(ev.values()))) if ev else float("-inf")
-            if score > best:  # model selection on the evaluation seeds (never the benchmark's 0..9)
-                best = score
-                shutil.copyfile(path, out / "local-gru-best.npz")
-            torch.save({"net": net.state_dict(), "target": target.state_dict(), "opt": opt.state_dict(),
-                        "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "iteration": it,
-                        "agent_steps": agent_steps, "best": best}, state_path)
+            best = evaluate_export(cfg, net, out, eval_cells, it, row, best)
+            save_state(state_path, rng, modules, iteration=it, agent_steps=agent_steps, best=best)
         log.write(row)
         if "eval/" + (f"{eval_cells[0].map}/{eval_cells[0].agents}" if eval_cells else "") in row:
             log.plot("iteration", "actor-critic, eval TNCT" + (" (from BC)" if cfg.init else " (from scratch)"))

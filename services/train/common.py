@@ -6,15 +6,20 @@
 - :func:`evaluate`: TNCT of exported weights through the product's own batch runner
   (``BatchRun`` with the ``local-gru`` controller), so what training reports is what ``cdc run``
   measures;
-- :class:`Log`: the CSV log and the training-curve plot (PNG and SVG).
+- :class:`Log`: the CSV log and the training-curve plot (PNG and SVG);
+- :func:`start_run`: the seeds, the run directory and its ``config.json``.
+
+The reinforcement-learning pieces (rewards, GAE, the PPO loss, checkpoint and resume) are in
+``rl.py``.
 """
 from __future__ import annotations
 
 import csv
+import json
 import os
 import random
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +41,16 @@ def seed_everything(seed: int, threads: int) -> None:
     torch.use_deterministic_algorithms(True)
 
 
+def start_run(cfg) -> Path:
+    """Seeds every stream from ``cfg.seed`` (``cfg.threads`` torch threads), creates ``cfg.out``
+    and writes the config there; returns the run directory."""
+    seed_everything(cfg.seed, cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    return out
+
+
 @dataclass(frozen=True)
 class Cell:
     map: str
@@ -47,6 +62,11 @@ class Cell:
 
 def parse_cells(maps: tuple[str, ...], agents: tuple[int, ...]) -> list[Cell]:
     return [Cell(m, int(n)) for m in maps for n in agents]
+
+
+def parse_eval_cells(specs: tuple[str, ...]) -> list[Cell]:
+    """``("map/N", ...)`` -> cells."""
+    return [Cell(s.split("/")[0], int(s.split("/")[1])) for s in specs]
 
 
 class Expert:
