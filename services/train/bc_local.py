@@ -4,11 +4,11 @@ The paper's stage (i): masked negative log-likelihood (eq. 4) of expert actions,
 back-propagation through time over whole agent trajectories; then optional DAgger rounds in
 which the student drives and the expert relabels the states it visits.
 
-    expert episodes (every (map, N) cell) -> pool of (T, agents) trajectories
-    for round in 0..dagger_rounds:
-        epochs over the pool: unroll 128 steps, gradient cut every ``tbptt`` steps
-        evaluate through BatchRun (TNCT), log, checkpoint
-        if round < dagger_rounds: student episodes relabelled by the expert join the pool
+    for round in 0..dagger_rounds (as :func:`train` reads top to bottom):
+        rollout:  round 0: expert episodes (every (map, N) cell) -> pool of (T, agents) trajectories;
+                  later rounds: student episodes relabelled by the expert join the pool
+        update:   epochs over the pool: unroll 128 steps, gradient cut every ``tbptt`` steps
+        evaluate: through BatchRun (TNCT); log, checkpoint (``state.pt`` and the pool)
 
 Stay bias: the experts wait a lot (ODrM ~46 % of samples, PIBT ~14 %), and a cloned policy that
 waits too often deadlocks. Samples whose only legal action is stay carry no information and get
@@ -19,18 +19,18 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
 from services.learn.local_net import LocalNet, NetConfig, count, export_npz, masked_logits
 from services.mapf import rng as streams
 from services.mapf.env import EnvConfig, LifelongEnv
 from services.mapf.heuristics import DistanceCache
-from services.train.common import Cell, Expert, Log, evaluate, parse_cells, seed_everything
+from services.train.common import Cell, Expert, Log, evaluate, parse_cells, parse_eval_cells, start_run
+from services.train.rl import gradient_step, load_state, save_state, weighted_nll
 
 
 @dataclass
@@ -62,11 +62,14 @@ class BCConfig:
     tau_ms: float = 20.0
 
 
+POOL = ("fov", "goal_vec", "coords", "mask", "label")  # the columns of a trajectory pool
+
+
 def collect(cfg: BCConfig, cells: list[Cell], episodes: int, seed0: int, student: LocalNet | None,
             rng: np.random.Generator) -> dict[str, np.ndarray]:
     """Episodes on every cell -> trajectories (T, M, ...) with the expert's label at every state.
     ``student`` None: the expert drives; else the student samples its actions and drives."""
-    cols: dict[str, list] = {k: [] for k in ("fov", "goal_vec", "coords", "mask", "label")}
+    cols: dict[str, list] = {k: [] for k in POOL}
     for ci, c in enumerate(cells):
         grid = c.grid(cfg.maps_dir)
         for e in range(episodes):
@@ -117,8 +120,7 @@ def bc_loss(net: LocalNet, batch: dict, h0: torch.Tensor, weights: torch.Tensor)
     """Masked NLL over a (T, B) chunk -> (loss, correct count, counted samples, h_T)."""
     logits, _, h = net.unroll(batch["fov"], batch["goal_vec"], batch["coords"], h0)
     logp = torch.log_softmax(masked_logits(logits, batch["mask"]), -1)
-    nll = -logp.gather(-1, batch["label"].unsqueeze(-1)).squeeze(-1)
-    loss = (nll * weights).sum() / weights.sum().clamp_min(1.0)
+    loss = weighted_nll(logp, batch["label"], weights)
     counted = weights > 0
     correct = ((logp.argmax(-1) == batch["label"]) & counted).sum()
     return loss, int(correct), int(counted.sum()), h
@@ -142,15 +144,45 @@ def accuracy(net: LocalNet, pool: dict, cfg: BCConfig) -> float:
     return correct / max(total, 1)
 
 
+def fit_epoch(cfg: BCConfig, net: LocalNet, opt, pool: dict, weights: np.ndarray, rng: np.random.Generator,
+              bar) -> tuple[float, float]:
+    """One epoch over the pool in shuffled minibatches of trajectories, truncated BPTT every
+    ``tbptt`` steps -> (mean loss, training accuracy on the counted samples)."""
+    t_len, m = pool["label"].shape
+    perm = rng.permutation(m)
+    losses, correct, counted = [], 0, 0
+    for s in range(0, m, cfg.batch):
+        cols = np.sort(perm[s:s + cfg.batch])
+        h = net.zero_state(len(cols))
+        for t0 in range(0, t_len, cfg.tbptt):
+            b = to_torch(pool, cols, t0, t0 + cfg.tbptt)
+            w = torch.from_numpy(np.ascontiguousarray(weights[t0:t0 + cfg.tbptt, cols]))
+            loss, c, n, h = bc_loss(net, b, h, w)
+            gradient_step(opt, net, loss, cfg.grad_clip)
+            h = h.detach()
+            losses.append(loss.item())
+            correct, counted = correct + c, counted + n
+        bar.update(1)
+        bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+    return float(np.mean(losses)), correct / max(counted, 1)
+
+
+def evaluate_export(cfg: BCConfig, net: LocalNet, out: Path, eval_cells: list[Cell], val: dict, rnd: int,
+                    row: dict) -> None:
+    """At a round's end: held-out accuracy, the exports (``local-gru.npz`` and the round's own;
+    BC-only = round 0) and their evaluation TNCT, into ``row``."""
+    row["val_acc"] = accuracy(net, val, cfg)
+    export_npz(net, str(out / "local-gru.npz"), meta=_meta(cfg, row))
+    export_npz(net, str(out / f"local-gru-round{rnd}.npz"), meta=_meta(cfg, row))
+    ev = evaluate(str(out / "local-gru.npz"), eval_cells, list(cfg.eval_seeds), cfg.maps_dir, cfg.steps)
+    row.update({f"eval/{k}": v for k, v in ev.items()})
+
+
 def train(cfg: BCConfig, progress: bool = True) -> dict:
     from tqdm import tqdm
 
-    seed_everything(cfg.seed, cfg.threads)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
-    cells = parse_cells(cfg.maps, cfg.agents)
-    eval_cells = [Cell(s.split("/")[0], int(s.split("/")[1])) for s in cfg.eval_cells]
+    out = start_run(cfg)
+    cells, eval_cells = parse_cells(cfg.maps, cfg.agents), parse_eval_cells(cfg.eval_cells)
     net = LocalNet(NetConfig(recurrent=cfg.recurrent))
     params, macs = count(net)
     print(f"local net: {params} parameters, {macs} multiply-adds per agent-step")
@@ -159,22 +191,18 @@ def train(cfg: BCConfig, progress: bool = True) -> dict:
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_epochs, eta_min=cfg.lr_final)
     rng = np.random.default_rng([cfg.seed, streams.TRAIN_BC])
     log = Log(out, cfg.resume)
-    state_path = out / "state.pt"
+    state_path, modules = out / "state.pt", {"net": net, "opt": opt, "sched": sched}
     start_round, pool = 0, None
     if cfg.resume and state_path.exists():
-        st = torch.load(state_path, weights_only=False)
-        net.load_state_dict(st["net"])
-        opt.load_state_dict(st["opt"])
-        sched.load_state_dict(st["sched"])
-        rng.bit_generator.state = st["rng"]
-        torch.set_rng_state(st["torch_rng"])
+        st = load_state(state_path, rng, modules)
         start_round = st["round"] + 1
-        pool = {k: np.load(out / f"pool_{k}.npy") for k in ("fov", "goal_vec", "coords", "mask", "label")}
+        pool = {k: np.load(out / f"pool_{k}.npy") for k in POOL}
         print(f"resumed after round {st['round']} ({pool['label'].shape[1]} trajectories)")
     val = collect(cfg, cells, 1, 5000 + cfg.seed, None, rng) if start_round <= cfg.dagger_rounds else None
     t_start = time.perf_counter()
     result = {}
     for rnd in range(start_round, cfg.dagger_rounds + 1):
+        # ---------------------------------------------------------------- rollout (expert, then DAgger)
         if rnd == 0:
             pool = collect(cfg, cells, cfg.episodes, 1000 + 10 * cfg.seed, None, rng)
         else:
@@ -184,42 +212,23 @@ def train(cfg: BCConfig, progress: bool = True) -> dict:
         bar = tqdm(total=cfg.epochs * ((m + cfg.batch - 1) // cfg.batch), desc=f"bc round {rnd}", file=None,
                    disable=not progress)
         for epoch in range(cfg.epochs):
-            perm = rng.permutation(m)
-            losses, correct, counted = [], 0, 0
-            for s in range(0, m, cfg.batch):
-                cols = np.sort(perm[s:s + cfg.batch])
-                h = net.zero_state(len(cols))
-                for t0 in range(0, t_len, cfg.tbptt):
-                    b = to_torch(pool, cols, t0, t0 + cfg.tbptt)
-                    w = torch.from_numpy(np.ascontiguousarray(weights[t0:t0 + cfg.tbptt, cols]))
-                    loss, c, n, h = bc_loss(net, b, h, w)
-                    opt.zero_grad()
-                    loss.backward()
-                    nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-                    opt.step()
-                    h = h.detach()
-                    losses.append(loss.item())
-                    correct, counted = correct + c, counted + n
-                bar.update(1)
-                bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+            # ------------------------------------------------------------ update
+            loss, train_acc = fit_epoch(cfg, net, opt, pool, weights, rng, bar)
             sched.step()
+            # ------------------------------------------------------------ evaluate (at the round's end), log
             row = {"round": rnd, "epoch": epoch, "epochs_total": rnd * cfg.epochs + epoch + 1,
-                   "samples": int(t_len * m), "loss": float(np.mean(losses)), "train_acc": correct / max(counted, 1),
+                   "samples": int(t_len * m), "loss": loss, "train_acc": train_acc,
                    "stay_weight": w_stay, "wall_s": round(time.perf_counter() - t_start, 1)}
             last = epoch == cfg.epochs - 1
             if last:
-                row["val_acc"] = accuracy(net, val, cfg)
-                export_npz(net, str(out / "local-gru.npz"), meta=_meta(cfg, row))
-                export_npz(net, str(out / f"local-gru-round{rnd}.npz"), meta=_meta(cfg, row))  # BC-only = round 0
-                ev = evaluate(str(out / "local-gru.npz"), eval_cells, list(cfg.eval_seeds), cfg.maps_dir, cfg.steps)
-                row.update({f"eval/{k}": v for k, v in ev.items()})
+                evaluate_export(cfg, net, out, eval_cells, val, rnd, row)
             log.write(row)
             if last:
                 log.plot("epochs_total", f"BC ({cfg.expert} expert), eval TNCT")
                 result = row
         bar.close()
-        torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                    "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "round": rnd}, state_path)
+        # ---------------------------------------------------------------- checkpoint
+        save_state(state_path, rng, modules, round=rnd)
         for k, v in pool.items():
             np.save(out / f"pool_{k}.npy", v)
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
