@@ -13,7 +13,7 @@ Decisions (the paper leaves them open):
   ``vertex`` = ``EV_VERTEX`` bit, ``edge`` = ``EV_EDGE`` bit (a swap attempt), ``wall`` =
   ``EV_WALL`` bit (a kernel slip into a wall or off the map: bounce-to-stay), ``wait`` = the agent
   did not move and its wait cause is not ``WAIT_GOAL`` — the same definition as the local reward
-  table's wait penalty (``services.train.ac_local.step_rewards``).
+  table's wait penalty (``services.train.rewards.step_rewards``).
 - **Target form: the decayed first occurrence** (the "decayed max"), not the noisy-or product.
   For rollout m let τ_m ∈ {1..H} be the first step at which event e happens to agent i; the
   rollout contributes ``ξ^(τ_m - 1)`` (0 if it never happens) and ``y = mean_m``. With ξ = 1 this is

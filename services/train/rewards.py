@@ -5,7 +5,7 @@
 
 Used by the local actor-critic stage (``ac_local``), the cloud stage (``cloud``) and the learning
 environments (``services.envs``). It needs NumPy only (no torch), so an environment can import it
-without the training stack. The choices the paper leaves open are in ``ac_local``'s module doc.
+without the training stack. The choices the paper leaves open are in :class:`RewardConfig`'s doc.
 """
 from __future__ import annotations
 
@@ -18,7 +18,13 @@ from services.mapf.kernel import EV_EDGE, EV_VERTEX, EV_WALL, WAIT_GOAL
 
 @dataclass
 class RewardConfig:
-    """The paper's reward table (module doc), shared by the local and the cloud stage."""
+    """The paper's reward table (module doc), the first fields of the local and the cloud stage's configs.
+
+    Choices the paper leaves open: ``alpha_d = 1`` with the distance measured along the grid (the
+    BFS distance, read from the guide channel: Manhattan distance rewards walking into a dead end of
+    a maze that points at the goal); ``c_comm = 0``, since a local policy never communicates and a
+    constant penalty changes no gradient. Rewards are scaled by ``reward_scale`` for the value
+    regression."""
 
     r_goal: float = 100.0
     c_step: float = 0.1
