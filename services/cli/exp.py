@@ -248,15 +248,11 @@ def _sweep_inputs(args) -> tuple[dict | None, dict | None]:
 
 def cmd_sweep_run(args) -> int:
     """Run a sweep here, without a server, on the process pool or on Ray (services/control_plane/sweep_run.py)."""
-    from services.control_plane.settings import Settings
-    from services.control_plane.sweep_run import run_sweep
+    from services.api import run_grid
 
     grid, base = _sweep_inputs(args)
     if args.workers is not None and args.workers < 1:
         raise ApiError(f"--workers: must be >= 1, got {args.workers}")
-    settings = Settings(data_dir=args.data_dir, maps_dir=args.maps_dir, backend=args.backend,
-                        database_url=args.db_url or os.environ.get("CDC_DB_URL") or None,
-                        ray_address=args.ray_address, max_parallel=args.workers).check()
     tty = sys.stderr.isatty() and not args.json
 
     def progress(agg: dict) -> None:
@@ -266,7 +262,10 @@ def cmd_sweep_run(args) -> int:
                   f"{'  ' + str({k: v for k, v in c.items() if k != 'completed'}) if len(c) > 1 else ''}",
                   end="", file=sys.stderr, flush=True)
 
-    agg = run_sweep(settings, grid=grid, base=base, name=args.name, resume=args.resume, progress=progress)
+    agg, settings = run_grid(grid, base, name=args.name, resume=args.resume, data_dir=args.data_dir,
+                             maps_dir=args.maps_dir, backend=args.backend, workers=args.workers,
+                             ray_address=args.ray_address, db_url=args.db_url or os.environ.get("CDC_DB_URL") or None,
+                             progress=progress)
     if tty:
         print(file=sys.stderr)
     if args.json:

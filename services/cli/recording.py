@@ -12,8 +12,8 @@ from __future__ import annotations
 import json
 import sys
 
+from services.api import recording_messages
 from services.recorder import mcap_tools
-from services.recorder.payloads import payload_json
 from services.recorder.mcap_writer import RecordingError
 
 
@@ -62,10 +62,9 @@ def cmd_cat(args) -> int:
     out = sys.stdout
     n = 0
     try:
-        for topic, enc, ns, data in mcap_tools.messages(args.path, topics):
+        for topic, enc, ns, payload in recording_messages(args.path, topics):
             if args.limit is not None and n >= args.limit:
                 break
-            payload = payload_json(enc, data)
             if args.json:
                 out.write(json.dumps({"topic": topic, "log_time_ns": ns, "encoding": enc, "data": payload},
                                      separators=(",", ":")) + "\n")

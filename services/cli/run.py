@@ -4,14 +4,15 @@ from __future__ import annotations
 import argparse
 import json
 
-from services.runner.flags import add_run_flags, config_from_args, run_experiment
+from services.api import run
+from services.runner.flags import add_run_flags, config_from_args
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from services.runner.summary import format_summary
 
     cfg = config_from_args(args)
-    summary = run_experiment(cfg, progress=not args.json)
+    summary = run(cfg, progress=not args.json).raw
     if args.json:
         print(json.dumps(summary))
     else:
