@@ -100,3 +100,16 @@ def test_bad_input_is_one_line_naming_the_field(call, exc, field):
     assert isinstance(e.value, ValueError)
     msg = str(e.value)
     assert msg.startswith(field) and "\n" not in msg
+
+
+def test_rows_to_pandas_only_with_pandas():
+    rows = api.Rows([{"seed": 0, "tnct": 3}, {"seed": 1, "tnct": 5}])
+    assert rows.column("tnct") == [3, 5]
+    try:
+        import pandas  # noqa: F401
+    except ImportError:
+        with pytest.raises(ImportError, match="^to_pandas: pandas is not installed"):
+            rows.to_pandas()
+    else:
+        df = rows.to_pandas()
+        assert list(df.columns) == ["seed", "tnct"] and df["tnct"].tolist() == [3, 5]
