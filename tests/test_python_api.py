@@ -113,3 +113,15 @@ def test_rows_to_pandas_only_with_pandas():
     else:
         df = rows.to_pandas()
         assert list(df.columns) == ["seed", "tnct"] and df["tnct"].tolist() == [3, 5]
+
+
+def test_service_mode_lockstep_equals_batch(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the service run's directory, runs/<id>/
+    cfg = {"agents": 6, "steps": 10, "seed": 1, "map": MAP, "edge_processes": 2}
+    svc = api.run(cfg, mode="service", lockstep=True)
+    batch = api.run(cfg, record=str(tmp_path / "batch.mcap"))
+    assert svc.mode == "service" and svc.tnct == batch.tnct and svc.events == batch.events
+    assert svc.recording and Path(svc.recording).is_file()
+    s, b = api.load_recording(svc.recording), api.load_recording(batch.recording)
+    np.testing.assert_array_equal(s.positions, b.positions)
+    np.testing.assert_array_equal(s.completed, b.completed)
