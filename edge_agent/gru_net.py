@@ -4,7 +4,15 @@ It reads the ``.npz`` that ``services.learn.local_net.export_npz`` writes and co
 what ``LocalNet.step`` computes (equal to 1e-5, tested), batched over the agents an edge hosts:
 
 - convolutions as one gather (im2col with precomputed flat indices; a "sink" column of zeros
-  stands in for the padding) and one 2-D matmul each, activations kept as (rows, channels);
+  stands in for the padding) and one matmul each, activations kept as (rows, channels);
+- every matmul stacked per agent ((n, rows, k) @ (k, m): one product of the same shape for each
+  agent), so an agent's logits and h_t are the same bits whatever batch it is computed in. One
+  2-D GEMM over all agents' rows is not: BLAS picks its blocking and kernels by the batch shape
+  and the CPU (measured with OpenBLAS here: batches of 1, 2, 3, 7, 31 or 33 agents gave rows
+  differing from the same agents in a batch of 256 by up to 1e-6, under OPENBLAS_CORETYPE=Haswell
+  every batch size did), and an edge process hosts a different batch than batch mode does, while
+  the sampled actions and the int8 h_t on the UL must not depend on the split (tested in
+  ``tests/test_local_gru.py``);
 - the GRU with PyTorch's gate order (r, z, n) and bias placement (``b_hn`` inside the reset
   gate's product: ``n = tanh(W_in x + b_in + r * (W_hn h + b_hn))``).
 
@@ -44,6 +52,11 @@ def _patch_index(h: int, w: int, c: int, k: int, pad: int, chw: bool) -> tuple[n
                     idx[oy * wo + ox, col] = ci * h * w + y * w + x if chw else (y * w + x) * c + ci
                 col += 1
     return idx, ho, wo
+
+
+def _rows_matmul(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``x @ w`` for rows ``x`` (n, k), one (1, k) @ (k, m) product per row (see the module doc)."""
+    return np.matmul(np.asarray(x, np.float32)[:, None, :], w)[:, 0]
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
@@ -149,29 +162,29 @@ class GruNet:
         x = np.empty((n, 3 * self.fov * self.fov + 1), np.float32)
         x[:, :-1] = fov.reshape(n, -1)
         x[:, -1] = 0.0
-        a = x.take(self._i1, axis=1).reshape(n * k1, -1) @ self._w1
+        a = np.matmul(x.take(self._i1, axis=1), self._w1)  # (n, k1, c1): one product per agent
         a += self._b1
         np.maximum(a, 0.0, out=a)
         a = a.reshape(n, k1 * c1)  # (n, cells*channels): HWC rows, the layout _i2 indexes
-        a = a.take(self._i2, axis=1).reshape(n * k2, -1) @ self._w2
+        a = np.matmul(a.take(self._i2, axis=1), self._w2)
         a += self._b2
         np.maximum(a, 0.0, out=a)
         a = a.reshape(n, k2 * c2)
-        a = a.take(self._i3, axis=1).reshape(n * k3, -1) @ self._w3
+        a = np.matmul(a.take(self._i3, axis=1), self._w3)
         a += self._b3
         np.maximum(a, 0.0, out=a)
-        e = a.reshape(n, k3 * c3) @ self._wf_conv
-        e += goal_vec @ self._wf_vec[:2] + coords @ self._wf_vec[2:] + self._bf
+        e = _rows_matmul(a.reshape(n, k3 * c3), self._wf_conv)
+        e += _rows_matmul(goal_vec, self._wf_vec[:2]) + _rows_matmul(coords, self._wf_vec[2:]) + self._bf
         np.maximum(e, 0.0, out=e)
         if self.recurrent:
-            gi = e @ self._w_ih + self._b_ih
-            gh = h @ self._w_hh + self._b_hh
+            gi = _rows_matmul(e, self._w_ih) + self._b_ih
+            gh = _rows_matmul(h, self._w_hh) + self._b_hh
             d = self.d_h
             r = _sigmoid(gi[:, :d] + gh[:, :d])
             z = _sigmoid(gi[:, d:2 * d] + gh[:, d:2 * d])
             nn_ = np.tanh(gi[:, 2 * d:] + r * gh[:, 2 * d:])
             h_new = (nn_ + z * (h - nn_)).astype(np.float32, copy=False)  # (1 - z) n + z h
         else:
-            h_new = np.tanh(e @ self._w_ff + self._b_ff).astype(np.float32, copy=False)
-        out = h_new @ self._w_heads + self._b_heads
+            h_new = np.tanh(_rows_matmul(e, self._w_ff) + self._b_ff).astype(np.float32, copy=False)
+        out = _rows_matmul(h_new, self._w_heads) + self._b_heads
         return out[:, :N_ACTIONS], out[:, N_ACTIONS], h_new

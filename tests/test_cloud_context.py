@@ -345,4 +345,9 @@ def test_only_agents_near_an_answered_agent_are_steered_and_the_rest_still_carry
     assert np.allclose(ro.belief.sum(axis=(2, 3)), 1.0, atol=1e-5)
     full = b.build(view, agents=np.arange(4))
     i0 = full.agents.tolist().index(0)
-    np.testing.assert_array_equal(ctx.x[0], full.x[i0])  # far agents change nothing the crop reads
+    # Far agents change nothing the crop reads, up to float32 rounding: the steered agents' GRU
+    # roll-outs run as one torch batch (2 agents here, 4 in `full`), and a GEMM's blocking, hence
+    # its summation order, depends on the batch shape and on the CPU's kernels (22 of 490 elements
+    # differed by <= 1.1e-8 on an AVX-512 EPYC). Crop values are probabilities and 0/1 maps, so
+    # 1e-6 is far below any difference a far agent could make (a whole cell's mass).
+    np.testing.assert_allclose(ctx.x[0], full.x[i0], rtol=0, atol=1e-6)

@@ -63,6 +63,33 @@ def test_numpy_equals_torch_on_random_inputs(tmp_path, recurrent):
     np.testing.assert_allclose(h1, th.numpy(), atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("recurrent", [True, False])
+def test_an_agents_step_is_the_same_bits_in_any_batch(tmp_path, recurrent):
+    """Bit for bit, not to a tolerance: an edge process runs the agents it hosts as one batch and
+    batch mode runs all agents as one, and the sampled action (an inverse CDF against a uniform)
+    and the int8 h_t on the UL must not depend on the split. A single 2-D GEMM over all rows
+    breaks this on some CPUs and batch sizes (see edge_agent/gru_net.py); run under
+    `make test-portable`'s dispatches too."""
+    torch.manual_seed(2)
+    export_npz(LocalNet(NetConfig(recurrent=recurrent)), str(tmp_path / "w.npz"))
+    g = GruNet(tmp_path / "w.npz")
+    rng = np.random.default_rng(4)
+    n = 97
+    fov = (rng.random((n, 3, 7, 7)) < 0.3).astype(np.float32)
+    gv, co = rng.standard_normal((n, 2)).astype(np.float32), rng.random((n, 2)).astype(np.float32)
+    h = (0.5 * rng.standard_normal((n, 128))).astype(np.float32)
+    whole = g.step(fov, gv, co, h)
+    for size in (1, 2, 3, 5, 7, 12, 16, 31, 33, 64):
+        for start in sorted({0, 1, (n - size) // 2, n - size}):
+            part = slice(start, start + size)
+            got = g.step(fov[part], gv[part], co[part], h[part])
+            for name, a, b in zip(("logits", "value", "h_t"), got, whole):
+                np.testing.assert_array_equal(a, b[part], err_msg=f"{name}, agents {start}..{start + size - 1}")
+    perm = rng.permutation(n)  # and in any order
+    for a, b in zip(g.step(fov[perm], gv[perm], co[perm], h[perm]), whole):
+        np.testing.assert_array_equal(a, b[perm])
+
+
 def test_numpy_equals_torch_on_real_observations_over_an_episode(random_weights):
     net, path = random_weights
     g = GruNet(path)
