@@ -314,10 +314,6 @@ def test_cli_parity(server, client):
 
 
 def test_service_mode_experiment(server, client):
-    from services.control_plane.configs import service_mode_available
-
-    if not service_mode_available():
-        pytest.skip("service mode (services/runner/service.py) is not installed")
     cfg = dict(SMALL, mode="service", steps=15, tpkt=0.1, controller="reserve-astar")
     r = client.post("/experiments", json=cfg)
     assert r.status_code == 201, r.text

@@ -137,10 +137,6 @@ def notes(store: Store, eid: str) -> list[tuple[str, str | None]]:
 @pytest.mark.parametrize("mode", ["batch", "service"])
 def test_server_killed_and_restarted_run_is_readopted(backend, mode):
     if mode == "service":
-        from services.control_plane.configs import service_mode_available
-
-        if not service_mode_available():
-            pytest.skip("service mode (services/runner/service.py) is not installed")
         cfg = dict(SERVICE, steps=2000)
     else:
         cfg = dict(BATCH, steps=3000)
@@ -222,10 +218,6 @@ def test_worker_finishes_when_its_server_never_returns(backend):
 @pytest.mark.parametrize("mode", ["batch", "service"])
 def test_worker_killed_run_is_interrupted(backend, mode):
     if mode == "service":
-        from services.control_plane.configs import service_mode_available
-
-        if not service_mode_available():
-            pytest.skip("service mode (services/runner/service.py) is not installed")
         cfg = dict(SERVICE, steps=100_000)
     else:
         cfg = dict(BATCH, steps=1_000_000)
