@@ -109,7 +109,12 @@ def test_numerically_safe_extremes():
             p = fbl_loss(g, k, n, log_term=lt)
             assert p.shape == (10, 5, 5)
             assert np.all(np.isfinite(p)) and np.all((p >= 0) & (p <= 1))
-        assert np.all(np.isfinite(db_to_linear(np.array([-1e4, 1e4]))) | True)
+        # dB far outside any link budget saturates without raising or NaN: 0 and +inf, which the
+        # loss maps to certain failure and certain success
+        lin = db_to_linear(np.array([-1e4, 1e4]))
+        assert lin[0] == 0.0 and lin[1] == np.inf
+        for lt in (False, True):
+            assert fbl_loss(lin, 1000, 1080, log_term=lt).tolist() == [1.0, 0.0]
         p = mean_success_rayleigh(g[:, 0, 0], 1000, 1080)
         assert np.all((p >= 0) & (p <= 1))
 
