@@ -146,15 +146,33 @@ def test_registry_and_batch_runner_with_an_ideal_channel():
     from services.runner.config import RunConfig
     from services.runner.controllers import CONTROLLERS as REG
 
-    # Deterministic for the seed (ODrM*'s budget is far above what this instance needs); every one of
-    # the 12 x 40 exchanges succeeds on the ideal channel at r_ch = 1. local-astar alone makes 25.
-    expected = {"odrm-astar": 28, "pibt": 30, "reserve-astar": 23}
-    for name, tnct in expected.items():
+    # Every one of the 12 x 40 exchanges succeeds on the ideal channel at r_ch = 1, so each cloud
+    # planner sees every agent at every step. What that must give, whatever the numbers:
+    # - planners that coordinate all agents leave the world kernel few vertex and edge conflicts to
+    #   resolve (only the stochastic kernel's slips cause them), against the many of local-astar,
+    #   whose robots plan alone (measured: 59 for local-astar, 2 to 4 for each planner);
+    # - PIBT and ODrM* turn that into more completed tasks than local-astar; reserve-astar's
+    #   prioritized reservations make robots wait for each other (blocked 71 times, 9 for
+    #   local-astar) and need not.
+    base = dict(map="gen:random:16x16:0.1:seed=2", agents=12, steps=40, seed=1, channel="ideal", rch=1.0,
+                tau_ms=1000.0)
+    runs = {name: run_batch(RunConfig(controller=name, **base)) for name in
+            ("local-astar", "odrm-astar", "pibt", "reserve-astar")}
+    conflicts = {k: s["events"]["vertex"] + s["events"]["edge"] for k, s in runs.items()}
+    for name in ("odrm-astar", "pibt", "reserve-astar"):
         assert name in REG
-        s = run_batch(RunConfig(map="gen:random:16x16:0.1:seed=2", agents=12, steps=40, seed=1, controller=name,
-                                channel="ideal", rch=1.0, tau_ms=1000.0))
-        assert s["steps"] == 40 and s["tnct"] == tnct, (name, s["tnct"])
-        assert s["packets"]["attempted"] == s["packets"]["delivered"] == 12 * 40
+        s = runs[name]
+        assert s["steps"] == 40 and s["packets"]["attempted"] == s["packets"]["delivered"] == 12 * 40
+        assert conflicts[name] * 4 <= conflicts["local-astar"], conflicts
+    assert min(runs["pibt"]["tnct"], runs["odrm-astar"]["tnct"]) > runs["local-astar"]["tnct"], \
+        {k: s["tnct"] for k, s in runs.items()}
+    assert runs["reserve-astar"]["events"]["blocked"] > 2 * runs["local-astar"]["events"]["blocked"]
+    # A regression pin besides: the batch runner is deterministic for the seed (ODrM*'s budget is
+    # far above what this instance needs), and these are its TNCTs at this configuration, recorded
+    # when the test was written (local-astar 25). A change in the kernel's draws, the goal stream or
+    # a planner shows here first; a deliberate one updates them and says why in its commit.
+    pinned = {"local-astar": 25, "odrm-astar": 28, "pibt": 30, "reserve-astar": 23}
+    assert {k: s["tnct"] for k, s in runs.items()} == pinned
 
 
 def test_expert_demonstrations(tmp_path):
@@ -210,6 +228,15 @@ def test_bench_planners_smoke(tmp_path):
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
     row = res["rows"][0]
+    # Our plain PIBT is the paper's algorithm, checked against pymapf's independent implementation
+    # of it on the same instance by the bench's own criterion (within 5 % of the reference, which
+    # at 15 tasks means equal); the tuned variant must not lose to it nor to ODrM* (the bench's
+    # check "tnct>=odrm"); measured 18 against 15 and 15.
+    assert row["ref_tnct"] > 0 and abs(row["plain_tnct"] - row["ref_tnct"]) <= 0.05 * row["ref_tnct"], row
+    assert row["tnct"] >= max(row["plain_tnct"], row["odrm_tnct"]), row
+    assert res["checks"]["tnct>=odrm"]
+    # Regression pin (deterministic for seed 0; recorded when the test was written): tuned 18,
+    # plain 15 = reference 15, ODrM* 15 on the same runner.
     assert (row["tnct"], row["plain_tnct"], row["ref_tnct"], row["odrm_tnct"]) == (18, 15, 15, 15), row
     assert row["conflicts"] == 0 and row["ref_failures"] == 0
     assert res["reference"] == "pymapf.algorithms.pibt.pibt_step" and "BatchRun" in res["runner"]
