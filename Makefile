@@ -3,7 +3,7 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed
 
-.PHONY: setup run test test-fast bench clean
+.PHONY: setup run test test-fast test-portable bench clean
 
 setup: $(STAMP)
 
@@ -47,6 +47,16 @@ test: setup
 test-fast: setup
 	.venv/bin/lint-imports --no-logo
 	$(PY) -m pytest -m "not slow"
+
+# The suite without `slow` tests under a second kernel dispatch, standing in for another CPU: torch's
+# ATen kernels at their baseline (ATEN_CPU_CAPABILITY), torch's MKL at AVX2, NumPy's SIMD loops at
+# x86-64-v2 only, OpenBLAS's GEMMs as on a Haswell (AVX2) machine; once on one thread, once on two.
+# A test that compares floats exactly where the batch shape, thread count or kernels differ fails here.
+PORTABLE := ATEN_CPU_CAPABILITY=default MKL_ENABLE_INSTRUCTIONS=AVX2 OPENBLAS_CORETYPE=Haswell \
+	NPY_DISABLE_CPU_FEATURES="X86_V3 X86_V4 AVX512_ICL AVX512_SPR"
+test-portable: setup
+	$(PORTABLE) OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m pytest -m "not slow"
+	$(PORTABLE) OMP_NUM_THREADS=2 OPENBLAS_NUM_THREADS=2 MKL_NUM_THREADS=2 $(PY) -m pytest -m "not slow"
 
 bench: setup
 	.venv/bin/cdc bench sim

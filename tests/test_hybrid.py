@@ -258,3 +258,30 @@ def test_a_resumed_cloud_training_logs_each_iteration_once_and_ends_where_a_stra
     a = cloud_net.load_npz(str(tmp_path / "straight" / "hybrid.npz")).state_dict()
     b = cloud_net.load_npz(str(tmp_path / "cut" / "hybrid.npz")).state_dict()
     assert all(torch_equal(a[k], b[k]) for k in a)
+
+
+# The shipped checkpoint, judged as tests/test_local_gru.py judges local-gru: docs/cloud_policy.md's
+# claim C3 (`hybrid` >= `local-gru`) on a dense map where the cloud has something to add. Measured
+# on random-32-32-20-like gen:random:32x32:0.2:seed=1, 128 agents, 64 steps, r_ch = 0.5, FBL
+# channel, batch mode: hybrid - local-gru = +3, +5, +5, +5 for seeds 0-3 (+6.0 mean, 7 of 8 won over
+# seeds 0-7, the worst -6), so the margin asked for, a mean of +2 and 3 of 4 seeds, leaves room for
+# a CPU on which the episodes take other turns. At r_ch = 1 on 32 steps the difference was noise
+# (-2.0 mean), as the bench's own table says of short horizons.
+JUDGE = dict(map="gen:random:32x32:0.2:seed=1", agents=128, steps=64, rch=0.5)
+JUDGE_SEEDS = (0, 1, 2, 3)
+
+
+def test_the_shipped_hybrid_checkpoint_beats_local_gru_paired_over_seeds(monkeypatch):
+    from cloud_server.hybrid import WEIGHTS_DIR
+
+    for var in ("CDC_LOCAL_GRU_WEIGHTS", "CDC_HYBRID_WEIGHTS"):
+        monkeypatch.delenv(var, raising=False)  # the shipped weights, both sides
+    diffs = []
+    for seed in JUDGE_SEEDS:
+        local = BatchRun(RunConfig(controller="local-gru", seed=seed, **JUDGE)).run()
+        run = BatchRun(RunConfig(controller="hybrid", seed=seed, **JUDGE))
+        assert run.link.cloud.net is not None and run.link.cloud.weights_path == str(WEIGHTS_DIR / "hybrid.npz")
+        hyb = run.run()
+        assert hyb["packets"]["delivered"] > 0  # residuals arrived
+        diffs.append(hyb["tnct"] - local["tnct"])
+    assert np.mean(diffs) >= 2.0 and sum(d > 0 for d in diffs) >= 3, diffs
