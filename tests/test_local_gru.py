@@ -327,3 +327,34 @@ def test_lockstep_service_equals_batch_with_shipped_local_gru(tmp_path):
     assert b["tnct"] > 0
     assert s["tnct"] == b["tnct"] and s["events"] == b["events"]
     assert s["handler_errors"]["edges"] == 0 and s["bad_messages"]["edges"] == 0
+
+
+@pytest.mark.parametrize("splits", [(1, 23), (5, 7, 12), (3, 3, 3, 3, 3, 3, 3, 3)])
+def test_edge_splits_give_the_same_logits_hidden_states_and_sampled_actions_as_one_batch(splits):
+    """What lockstep service mode relies on, in-process and over uneven splits: edges hosting
+    agents (1, 23), (5, 7, 12), ... each run one LocalGru over their own rows, and every step's
+    logits, h_t (the int8 UL payload is a function of it) and sampled actions are the bits one
+    controller over all 24 agents gives, with the shipped weights and uniforms keyed by agent."""
+    from edge_agent.core import selection_uniforms
+
+    path = WEIGHTS_DIR / "local-gru.npz"  # the shipped policy, whatever CDC_LOCAL_GRU_WEIGHTS says
+    grid, world = _env(n=24, seed=1)
+    bounds = np.cumsum((0,) + splits)
+    parts = [np.arange(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+    whole = LocalGru(path)
+    whole.reset(grid, np.arange(24), world.cache, 0)
+    edges = [LocalGru(path) for _ in parts]
+    for e, ids in zip(edges, parts):
+        e.reset(grid, ids, world.cache, 0)
+    for _ in range(12):
+        obs = world.observe()
+        logits = whole.act(obs)
+        u = selection_uniforms(7, obs)
+        actions = select_actions(logits, obs.mask, True, u)
+        for e, ids in zip(edges, parts):
+            sub = obs.subset(ids)
+            np.testing.assert_array_equal(e.act(sub), logits[ids])
+            np.testing.assert_array_equal(e.hidden_of_rows(sub), whole.hidden[ids])
+            np.testing.assert_array_equal(select_actions(logits[ids], sub.mask, True, selection_uniforms(7, sub)),
+                                          actions[ids])
+        world.step(actions)
