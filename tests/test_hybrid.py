@@ -265,8 +265,8 @@ def test_a_resumed_cloud_training_logs_each_iteration_once_and_ends_where_a_stra
 # on random-32-32-20-like gen:random:32x32:0.2:seed=1, 128 agents, 64 steps, r_ch = 0.5, FBL
 # channel, batch mode: hybrid - local-gru = +3, +5, +5, +5 for seeds 0-3 (+6.0 mean, 7 of 8 won over
 # seeds 0-7, the worst -6), so the margin asked for, a mean of +2 and 3 of 4 seeds, leaves room for
-# a CPU on which the episodes take other turns. At r_ch = 1 on 32 steps the difference was noise
-# (-2.0 mean), as the bench's own table says of short horizons.
+# a CPU on which the episodes take other turns. At r_ch = 1 on 32 steps it was noise (-2.0 mean over
+# seeds 0-3), and r_ch = 0.25 was no cheaper. About 25 s of CPU (75 s wall on a loaded 2-core machine).
 JUDGE = dict(map="gen:random:32x32:0.2:seed=1", agents=128, steps=64, rch=0.5)
 JUDGE_SEEDS = (0, 1, 2, 3)
 
