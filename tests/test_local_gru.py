@@ -63,6 +63,33 @@ def test_numpy_equals_torch_on_random_inputs(tmp_path, recurrent):
     np.testing.assert_allclose(h1, th.numpy(), atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("recurrent", [True, False])
+def test_an_agents_step_is_the_same_bits_in_any_batch(tmp_path, recurrent):
+    """Bit for bit, not to a tolerance: an edge process runs the agents it hosts as one batch and
+    batch mode runs all agents as one, and the sampled action (an inverse CDF against a uniform)
+    and the int8 h_t on the UL must not depend on the split. A single 2-D GEMM over all rows
+    breaks this on some CPUs and batch sizes (see edge_agent/gru_net.py); run under
+    `make test-portable`'s dispatches too."""
+    torch.manual_seed(2)
+    export_npz(LocalNet(NetConfig(recurrent=recurrent)), str(tmp_path / "w.npz"))
+    g = GruNet(tmp_path / "w.npz")
+    rng = np.random.default_rng(4)
+    n = 97
+    fov = (rng.random((n, 3, 7, 7)) < 0.3).astype(np.float32)
+    gv, co = rng.standard_normal((n, 2)).astype(np.float32), rng.random((n, 2)).astype(np.float32)
+    h = (0.5 * rng.standard_normal((n, 128))).astype(np.float32)
+    whole = g.step(fov, gv, co, h)
+    for size in (1, 2, 3, 5, 7, 12, 16, 31, 33, 64):
+        for start in sorted({0, 1, (n - size) // 2, n - size}):
+            part = slice(start, start + size)
+            got = g.step(fov[part], gv[part], co[part], h[part])
+            for name, a, b in zip(("logits", "value", "h_t"), got, whole):
+                np.testing.assert_array_equal(a, b[part], err_msg=f"{name}, agents {start}..{start + size - 1}")
+    perm = rng.permutation(n)  # and in any order
+    for a, b in zip(g.step(fov[perm], gv[perm], co[perm], h[perm]), whole):
+        np.testing.assert_array_equal(a, b[perm])
+
+
 def test_numpy_equals_torch_on_real_observations_over_an_episode(random_weights):
     net, path = random_weights
     g = GruNet(path)
@@ -300,3 +327,34 @@ def test_lockstep_service_equals_batch_with_shipped_local_gru(tmp_path):
     assert b["tnct"] > 0
     assert s["tnct"] == b["tnct"] and s["events"] == b["events"]
     assert s["handler_errors"]["edges"] == 0 and s["bad_messages"]["edges"] == 0
+
+
+@pytest.mark.parametrize("splits", [(1, 23), (5, 7, 12), (3, 3, 3, 3, 3, 3, 3, 3)])
+def test_edge_splits_give_the_same_logits_hidden_states_and_sampled_actions_as_one_batch(splits):
+    """What lockstep service mode relies on, in-process and over uneven splits: edges hosting
+    agents (1, 23), (5, 7, 12), ... each run one LocalGru over their own rows, and every step's
+    logits, h_t (the int8 UL payload is a function of it) and sampled actions are the bits one
+    controller over all 24 agents gives, with the shipped weights and uniforms keyed by agent."""
+    from edge_agent.core import selection_uniforms
+
+    path = WEIGHTS_DIR / "local-gru.npz"  # the shipped policy, whatever CDC_LOCAL_GRU_WEIGHTS says
+    grid, world = _env(n=24, seed=1)
+    bounds = np.cumsum((0,) + splits)
+    parts = [np.arange(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+    whole = LocalGru(path)
+    whole.reset(grid, np.arange(24), world.cache, 0)
+    edges = [LocalGru(path) for _ in parts]
+    for e, ids in zip(edges, parts):
+        e.reset(grid, ids, world.cache, 0)
+    for _ in range(12):
+        obs = world.observe()
+        logits = whole.act(obs)
+        u = selection_uniforms(7, obs)
+        actions = select_actions(logits, obs.mask, True, u)
+        for e, ids in zip(edges, parts):
+            sub = obs.subset(ids)
+            np.testing.assert_array_equal(e.act(sub), logits[ids])
+            np.testing.assert_array_equal(e.hidden_of_rows(sub), whole.hidden[ids])
+            np.testing.assert_array_equal(select_actions(logits[ids], sub.mask, True, selection_uniforms(7, sub)),
+                                          actions[ids])
+        world.step(actions)
