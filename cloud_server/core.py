@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.bus import packets
-from services.mapf.controller import CloudController, CloudView
+from services.mapf.controller import CloudController, CloudView, call_checked, checked_logits, controller_name
 
 
 class Belief:
@@ -51,7 +51,8 @@ def dl_packets(t: int, controller: CloudController, view: CloudView, peers_of: d
     answer = np.flatnonzero(view.answer)
     if len(answer) == 0:
         return {}
-    logits = np.asarray(controller.plan(view), np.float32)
+    who = f"cloud controller {controller_name(controller)}: plan"
+    logits = checked_logits(call_checked(controller.plan, view, who), len(view.answer), who, view.answer)
     # An override travels as actions (8 bit per agent), a residual as quantized logits.
     actions = np.argmax(logits, axis=1) if controller.mode == "override" else None
     out = {}

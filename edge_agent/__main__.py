@@ -39,6 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     from services.bus.timing import StepTiming
     from services.mapf.maps import resolve_map
 
+    from services.mapf.controller import ControllerError
+
     from .controllers import resolve
     from .process import run_edge
 
@@ -70,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         stats = run_edge(node, args.edge_index, agents, controller, grid, int(cfg["seed"]), timing,
                          has_cloud=args.cloud_mode != "none", cloud_mode=args.cloud_mode, parts=parts)
+    except ControllerError as e:  # its reset raised
+        stats = {"fatal": str(e)}
     finally:
         try:
             node.publish(node.keys.metrics, "metrics", t=-1, source=f"edge/{args.edge_index}", final=True,
@@ -77,6 +81,9 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             node.close()
             session.close()
+    if stats.get("fatal"):  # the controller failed: one line, and an exit status the launcher reports
+        print(f"edge: error: {stats['fatal']}", file=sys.stderr)
+        return 3
     return 0
 
 

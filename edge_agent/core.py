@@ -19,12 +19,20 @@ from __future__ import annotations
 import numpy as np
 
 from services.bus import packets
-from services.mapf.controller import Observation, combine, one_hot_logits, select_actions
+from services.mapf.controller import (Observation, call_checked, checked_logits, combine, controller_name,
+                                     one_hot_logits, select_actions)
 from services.mapf.rng import EDGE_SELECT, keyed_uniforms
 
 
 def selection_uniforms(seed: int, obs: Observation) -> np.ndarray:
     return keyed_uniforms(seed, EDGE_SELECT, obs.t, obs.agent_ids, 1)[:, 0]
+
+
+def local_logits(controller, obs: Observation) -> np.ndarray:
+    """``controller.act(obs)`` checked: ``(obs.n, 5)`` float32 logits, or a one-line
+    ``ControllerError`` naming the controller (it raised, or returned a wrong shape or NaN)."""
+    who = f"edge controller {controller_name(controller)}: act"
+    return checked_logits(call_checked(controller.act, obs, who), obs.n, who)
 
 
 def hidden_dim(controller) -> int:

@@ -33,6 +33,7 @@ from services.bus.inbox import CURRENT, FUTURE, POLL_S, StepInbox
 from services.bus.node import Node
 from services.bus.schemas import Kind
 from services.bus.timing import StepTiming
+from services.mapf.controller import ControllerError, call_checked, controller_name
 from services.mapf.grid import Grid
 from services.mapf.fields import FieldCache
 
@@ -128,7 +129,15 @@ class EdgeLoop:
         self.stats["obs_latency_s"].append((msg["_recv_ns"] - t0) / 1e9)
         obs = msg["obs"]
         c0 = time.perf_counter()
-        local = self.controller.act(obs)
+        try:
+            local = core.local_logits(self.controller, obs)
+        except ControllerError as e:
+            # A broken controller ends this process with the one line (main prints it, the
+            # launcher reports it): acting on, it would only stall every step at its deadline.
+            self.stats["fatal"] = str(e)
+            self.quit = True
+            self.cond.notify()
+            return
         hidden = core.d2d_hidden(self.controller, obs) if self.d2d else None
         st = _Step(t, t0, obs, local, time.perf_counter() - c0, hidden)
         if hidden is not None:
@@ -328,8 +337,8 @@ def run_edge(node: Node, edge_index: int, agent_ids: range, controller, grid: Gr
     # The controller keeps its agents' current fields; the cache only spares repeated BFS, so a
     # small budget keeps the on-board footprint flat over a long run. A (re)started edge resets
     # its controller: recurrent states start again from zeros.
-    controller.reset(grid, np.arange(agent_ids.start, agent_ids.stop),
-                     FieldCache(grid, max_bytes=2 * 2**20), seed)
+    call_checked(lambda ids: controller.reset(grid, ids, FieldCache(grid, max_bytes=2 * 2**20), seed),
+                 np.arange(agent_ids.start, agent_ids.stop), f"edge controller {controller_name(controller)}: reset")
     loop = EdgeLoop(node, edge_index, agent_ids, controller, grid, seed, timing, has_cloud, cloud_mode, parts)
     keys = node.keys
     # (d2d publishers are declared on first use: an edge talks only to the edges near its robots.)

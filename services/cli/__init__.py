@@ -48,6 +48,13 @@ def main(argv: list[str] | None = None) -> int:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"cdc: error: {msg}", file=sys.stderr)
         return 2
+    except RuntimeError as e:  # a service run that failed (a child exited with an error): its one line
+        from services.runner.service import ServiceError
+
+        if not isinstance(e, ServiceError):
+            raise
+        print(f"cdc: error: {str(e).splitlines()[0] if str(e) else 'service run failed'}", file=sys.stderr)
+        return 1
     return int(rc or 0)
 
 

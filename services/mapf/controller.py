@@ -85,24 +85,134 @@ class CloudView:
 
 @runtime_checkable
 class EdgeController(Protocol):
+    """An on-board controller: the policy every robot runs on its own observation.
+
+    **Receives** an :class:`Observation` of the agents one edge hosts (in batch mode every
+    agent; in service mode the contiguous block of one edge process): their ids, own cells,
+    goals, egocentric FOV tensors, goal vectors, coordinates, legality masks and the ids and
+    cells of the peers inside each FOV. Never the other agents' goals, never the cloud's view:
+    what the cloud sends comes back only as the DL, which the edge applies to these logits
+    after :meth:`act` (``combine``: replaced in ``override`` mode, added in ``residual`` mode).
+
+    **Returns** from :meth:`act` float logits ``(obs.n, 5)`` over :data:`~services.mapf.grid.ACTIONS`
+    (stay, up, down, left, right), one row per row of ``obs``; finite or ``-inf`` (never NaN or
+    ``+inf``). Illegal moves need not be masked: :func:`select_actions` masks them, then takes
+    the argmax (``sample = False``) or samples the masked softmax with seeded uniforms keyed by
+    (seed, step, agent) (``sample = True``), so the result does not depend on how agents are
+    split over processes. A controller that decides actions directly returns
+    :func:`one_hot_logits` of them. A wrong-shaped, non-numeric or NaN return, or an exception,
+    ends the run with a one-line :class:`ControllerError` naming the controller.
+
+    **State.** :meth:`reset` is called once per episode (and again when an edge process
+    restarts) with the map, the global ids of the agents this instance hosts (in row order),
+    a distance-field cache and the run's seed. A recurrent controller also sets
+    ``hidden_dim = d_h`` and offers ``hidden_of_rows(obs) -> (obs.n, d_h) float32`` (its h_t
+    after :meth:`act`): that is the UL payload beside positions (int8 on the air, so each
+    granted UL grows by ``d_h`` bytes per agent it reports) and what FOV peers hear over d2d.
+    Without ``hidden_dim`` (or 0) the UL carries positions only. Optional ``hidden`` (a
+    property, ``(n, d_h)``) lets recorders see the state; nothing else is read.
+    """
+
     name: str
     sample: bool  # True: actions are sampled from softmax(logits); False: argmax
 
-    def reset(self, grid: Grid, agent_ids: np.ndarray, cache: FieldCache, seed: int) -> None: ...
+    def reset(self, grid: Grid, agent_ids: np.ndarray, cache: FieldCache, seed: int) -> None:
+        """Start an episode on ``grid`` for the agents ``agent_ids`` (the rows :meth:`act` gets)."""
+        ...
 
-    def act(self, obs: Observation) -> np.ndarray: ...
+    def act(self, obs: Observation) -> np.ndarray:
+        """``(obs.n, 5)`` float logits for the rows of ``obs`` (see the class docstring)."""
+        ...
 
 
 @runtime_checkable
 class CloudController(Protocol):
+    """The cloud side: plans for the whole fleet from what reached it over the UL.
+
+    **Receives** a :class:`CloudView` per step: the last reported cell of every agent (``-1``
+    never reported) and the step of that report (``last_seen``: stale between UL deliveries;
+    a sender reports itself and its FOV peers), which agents were refreshed this step
+    (``reported``), every agent's current goal (the cloud is the task manager), the last
+    uploaded hidden states when the edge controller has them (``hidden``, ``(N, d_h)``), and
+    ``answer``: the agents the channel granted a DL this step. Never ground truth.
+
+    **Returns** from :meth:`plan` float logits ``(N, 5)``, one row per agent; only the rows with
+    ``view.answer`` are sent, one DL packet per answered agent carrying its own row and those of
+    the peers it reported. With ``mode = "override"`` the DL carries actions (the row's argmax,
+    one byte per agent) that replace the local choice; with ``mode = "residual"`` it carries the
+    row as quantized logits (one byte per action) added to the edge's local logits. A DL that
+    misses its deadline, or is lost, leaves the local logits alone. Returned rows must be finite
+    or ``-inf`` (a residual: finite); a wrong shape, NaN or an exception ends the run with a
+    one-line :class:`ControllerError` naming the controller.
+
+    **Options** a class may add: ``allocates = True`` with ``dl_scores() -> (N,)`` (the channel
+    then grants the DL to the top-scored candidates instead of by SNR); ``configure(run)`` to
+    read the run's radio settings; ``hidden_dim`` to size the belief's hidden states;
+    ``warm_tables()`` for per-map tables built before step 0; ``summary() -> dict`` for the
+    run's final report. The constructor takes keyword ``tau_ms`` (the DL deadline).
+    """
+
     name: str
     mode: str  # "override" | "residual"
 
-    def reset(self, grid: Grid, num_agents: int, cache: FieldCache, seed: int) -> None: ...
+    def reset(self, grid: Grid, num_agents: int, cache: FieldCache, seed: int) -> None:
+        """Start an episode on ``grid`` with agents ``0 .. num_agents - 1``."""
+        ...
 
     def plan(self, view: CloudView) -> np.ndarray:
         """(N, 5) logits; only rows with ``view.answer`` are used."""
         ...
+
+
+class ControllerError(ValueError):
+    """A controller failed at run time (raised, or returned something that is not its logits):
+    one line naming the controller and what was wrong."""
+
+
+def controller_name(ctl) -> str:
+    """``'name' (module:Class)``: how errors name a controller instance."""
+    cls = type(ctl)
+    return f"{getattr(ctl, 'name', cls.__name__)!r} ({cls.__module__}:{cls.__qualname__})"
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0]}" if text else type(e).__name__
+
+
+def checked_logits(out, rows: int, who: str, rows_used: np.ndarray | None = None) -> np.ndarray:
+    """``out`` as float32 ``(rows, 5)`` logits, or :class:`ControllerError` saying what is wrong
+    with it (``who`` names the controller and the call). ``rows_used``: a bool mask of the rows
+    that are read (the cloud's answered agents); only they are checked for NaN / ``+inf``."""
+    try:
+        arr = np.asarray(out)
+    except Exception as e:  # noqa: BLE001 - anything the plugin returned
+        raise ControllerError(f"{who}: returned {type(out).__name__}, not an array ({_first_line(e)})") from None
+    if arr.shape == (rows,) and rows != 5:
+        raise ControllerError(f"{who}: returned shape {arr.shape} (actions?), expected ({rows}, 5) logits over the "
+                              f"5 actions (one_hot_logits(actions) turns actions into logits)")
+    if arr.shape != (rows, 5):
+        raise ControllerError(f"{who}: returned shape {arr.shape}, expected ({rows}, 5) logits over the 5 actions")
+    if arr.dtype.kind not in "fiu":
+        raise ControllerError(f"{who}: returned dtype {arr.dtype}, expected float logits")
+    arr = arr.astype(np.float32, copy=False)
+    used = arr if rows_used is None else arr[rows_used]
+    bad = np.isnan(used) | (used == np.inf)
+    if bad.any():
+        r = int(np.flatnonzero(bad.any(axis=1))[0])
+        kind = "NaN" if np.isnan(used).any() else "+inf"
+        raise ControllerError(f"{who}: returned {kind} logits ({int(bad.sum())} entries, first in row {r})")
+    return arr
+
+
+def call_checked(fn, arg, who: str):
+    """``fn(arg)``, an exception in it re-raised as one line :class:`ControllerError` (``who``)."""
+    try:
+        return fn(arg)
+    except ControllerError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a plugin may raise anything
+        raise ControllerError(f"{who}: raised {_first_line(e)}") from None
 
 
 def masked(logits: np.ndarray, mask: np.ndarray) -> np.ndarray:

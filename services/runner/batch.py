@@ -95,7 +95,7 @@ class BatchRun:
         env = self.env
         t0 = time.perf_counter()
         obs = env.observe()
-        logits = self.edge.act(obs)
+        logits = edge_core.local_logits(self.edge, obs)  # checked: a plugin's bad return is one line
         link_step = None
         if self.link is not None:
             link_step = self.link.step(obs, logits, hidden=edge_core.d2d_hidden(self.edge, obs))

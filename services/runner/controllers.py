@@ -225,6 +225,10 @@ class Registry(Mapping):
         self._entry_points: dict[str, EntryPoint] | None = None
         self._plugins: dict[str, ControllerSpec] = {}
 
+    def builtin_names(self) -> list[str]:
+        """The project's own controllers (reads no entry point)."""
+        return list(self._builtin)
+
     def plugin_entry_points(self) -> dict[str, EntryPoint]:
         """The group's entry points by name, read once; imports none of them."""
         if self._entry_points is None:

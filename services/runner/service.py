@@ -167,11 +167,25 @@ class Launch:
             self.start_cloud()
         for k in range(self.cfg.edge_processes):
             self.start_edge(k)
-        missing = self.node.wait_alive(self.expected(), READY_TIMEOUT_S)
-        if missing:
-            self.stop()
-            raise ServiceError(f"service: processes never became ready: {', '.join(sorted(missing))} "
-                               f"(logs in {self.run_dir})")
+        # Wait for every liveliness token, watching the children: one that exits first (a bad
+        # config, a missing checkpoint, a broken plugin) stops the run now, with its own last
+        # error line, instead of a timeout naming everyone still missing.
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        missing = self.expected()
+        while True:
+            missing = self.expected() - self.node.alive()
+            if not missing:
+                return
+            exited = child_failure(self)
+            if exited:
+                self.stop()
+                raise ServiceError(exited)
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.02)
+        self.stop()
+        raise ServiceError(f"service: processes never became ready within {READY_TIMEOUT_S:.0f} s: "
+                           f"{', '.join(sorted(missing))} (logs in {self.run_dir})")
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
         p = self.procs.get(name)
@@ -213,6 +227,29 @@ class Launch:
         return [p.pid for p in self.procs.values()]
 
 
+def child_failure(launch) -> str | None:
+    """One line for the first child of ``launch`` that exited on its own with an error status (a
+    signal's kill, e.g. a test's fault injection, is not one): its name, status and last error line."""
+    for name, p in launch.procs.items():
+        code = p.poll()
+        if code is not None and code > 0:
+            return f"service: {name} exited with status {code}: {last_error_line(launch.run_dir, name)}"
+    return None
+
+
+def last_error_line(run_dir: Path, name: str) -> str:
+    """The last line of process ``name``'s log that reads as an error (else its last line)."""
+    try:
+        lines = [ln.strip() for ln in (run_dir / f"{name.replace('/', '-')}.log")
+                 .read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        lines = []
+    for ln in reversed(lines):
+        if "error" in ln.lower():
+            return ln
+    return lines[-1] if lines else f"(no output; see {run_dir})"
+
+
 def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None = None,
                 stop: threading.Event | None = None, run_dir: str | Path | None = None,
                 faults: Callable[["Launch", int], None] | None = None, **launch_kwargs) -> dict:
@@ -248,6 +285,9 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
                 last_t = t
                 if faults is not None:
                     faults(launch, t)
+            exited = child_failure(launch)  # a child that failed (a broken plugin): stop now, with its line
+            if exited and "world" not in finals:
+                raise ServiceError(exited)
             if launch.procs["world"].poll() is not None and "world" not in finals:
                 _drain(launch, finals, on_step, bar, recorder, timeout=0.5)
                 if "world" not in finals:

@@ -117,13 +117,30 @@ def maps(request: Request):
 
 @router.get("/controllers", operation_id="list_controllers", summary="Controllers this installation offers")
 def controllers():
-    from services.runner.controllers import CONTROLLERS
+    from services.runner.controllers import CONTROLLERS, PluginError
 
     from ..configs import service_mode_available
 
-    return {"controllers": [{"name": s.name, "cloud": s.cloud is not None, "summary": s.summary}
-                            for s in CONTROLLERS.values()],
-            "modes": ["batch", "service"] if service_mode_available() else ["batch"]}
+    # Listing loads every plugin: a broken one is listed with its one-line error, never a 500
+    # that would hide the good ones.
+    out = []
+    try:
+        names = list(CONTROLLERS)
+    except PluginError as e:  # the entry points themselves clash: the project's own table still lists
+        names = CONTROLLERS.builtin_names()
+        out_error = str(e)
+    else:
+        out_error = None
+    for name in names:
+        try:
+            s = CONTROLLERS[name]
+            out.append({"name": s.name, "cloud": s.cloud is not None, "summary": s.summary})
+        except PluginError as e:
+            out.append({"name": name, "cloud": None, "summary": "", "error": str(e)})
+    body = {"controllers": out, "modes": ["batch", "service"] if service_mode_available() else ["batch"]}
+    if out_error:
+        body["error"] = out_error
+    return body
 
 
 @health_router.get("/health", operation_id="health",
