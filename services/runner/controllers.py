@@ -37,6 +37,8 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Callable
 
+import numpy as np
+
 from edge_agent.controllers import edge_ref
 from edge_agent.local_astar import AStarPlain, LocalAStar
 from edge_agent.local_gru import LocalGru, LocalGruNoIL
@@ -192,6 +194,28 @@ def _checked_cloud(where: str, factory: Callable[[], type]) -> Callable[[], type
     return cloud
 
 
+def _probe_edge(where: str, cls: type) -> None:
+    """One step of a plugin's edge class on a 4x4 map with 3 agents, so a constructor or a
+    return that is wrong in every step (a wrong shape, actions instead of logits, NaN) is a
+    :class:`PluginError` at validation (a 422 over REST), not a failed run. A return that goes
+    wrong only later is still caught at run time (``ControllerError``, ``edge_agent/core.py``)."""
+    from edge_agent.core import local_logits
+    from services.mapf.controller import ControllerError
+    from services.mapf.env import EnvConfig, LifelongEnv
+    from services.mapf.maps import empty_map
+
+    grid = empty_map(4, 4)
+    env = LifelongEnv(grid, EnvConfig(agents=3, steps=2, seed=0, fov=3))
+    try:
+        edge = cls()
+        edge.reset(grid, np.arange(3), env.cache, 0)
+        local_logits(edge, env.observe())
+    except ControllerError as e:
+        raise PluginError(f"{where}: on a 4x4 test map, {str(e).split(': ', 1)[-1]}") from None
+    except Exception as e:  # noqa: BLE001 - the constructor or reset of a plugin may raise anything
+        raise PluginError(f"{where}: edge class {cls.__qualname__} fails on a 4x4 test map ({_first_line(e)})") from None
+
+
 def load_plugin(ep: EntryPoint) -> ControllerSpec:
     """The :class:`ControllerSpec` entry point ``ep`` names, checked (:class:`PluginError` if not)."""
     where = f"controller: plugin {ep.name!r} ({ep.value})"
@@ -209,6 +233,7 @@ def load_plugin(ep: EntryPoint) -> ControllerSpec:
     lacks = _lacks(spec.edge, EdgeController)
     if lacks:
         raise PluginError(f"{where}: edge class {spec.edge.__qualname__} lacks {', '.join(lacks)}")
+    _probe_edge(where, spec.edge)
     if spec.cloud is None:
         return spec
     if not callable(spec.cloud):
