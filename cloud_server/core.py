@@ -51,7 +51,9 @@ def dl_packets(t: int, controller: CloudController, view: CloudView, peers_of: d
     answer = np.flatnonzero(view.answer)
     if len(answer) == 0:
         return {}
-    who = f"cloud controller {controller_name(controller)}: plan"
+    def who() -> str:
+        return f"cloud controller {controller_name(controller)}: plan"
+
     logits = checked_logits(call_checked(controller.plan, view, who), len(view.answer), who, view.answer)
     # An override travels as actions (8 bit per agent), a residual as quantized logits.
     actions = np.argmax(logits, axis=1) if controller.mode == "override" else None

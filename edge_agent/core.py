@@ -31,7 +31,9 @@ def selection_uniforms(seed: int, obs: Observation) -> np.ndarray:
 def local_logits(controller, obs: Observation) -> np.ndarray:
     """``controller.act(obs)`` checked: ``(obs.n, 5)`` float32 logits, or a one-line
     ``ControllerError`` naming the controller (it raised, or returned a wrong shape or NaN)."""
-    who = f"edge controller {controller_name(controller)}: act"
+    def who() -> str:
+        return f"edge controller {controller_name(controller)}: act"
+
     return checked_logits(call_checked(controller.act, obs, who), obs.n, who)
 
 

@@ -245,9 +245,12 @@ SMALL = dict(map="gen:random:16x16:0.1:seed=2", agents=8, steps=12, seed=1, chan
 
 AT_RUN_TIME = [
     ("late-raise", "edge controller 'late' (cdc_broken_edges:LateRaise): act: raised RuntimeError: boom at step 3"),
-    ("late-nan", "edge controller 'late' (cdc_broken_edges:LateNan): act: returned NaN logits (1 entries, first in row 0)"),
-    ("late-shape", "edge controller 'late' (cdc_broken_edges:LateShape): act: returned shape (8, 4), expected (8, 5)"),
-    ("cloud-raises", "cloud controller 'raising-cloud' (cdc_broken_edges:RaisingCloud): plan: raised KeyError: 'no plan'"),
+    ("late-nan", "edge controller 'late' (cdc_broken_edges:LateNan): act: returned NaN logits "
+                 "(1 entries, first in row 0)"),
+    ("late-shape", "edge controller 'late' (cdc_broken_edges:LateShape): act: returned shape (8, 4), "
+                   "expected (8, 5)"),
+    ("cloud-raises", "cloud controller 'raising-cloud' (cdc_broken_edges:RaisingCloud): plan: raised "
+                     "KeyError: 'no plan'"),
     ("cloud-nan", "cloud controller 'nan-cloud' (cdc_broken_edges:NanCloud): plan: returned NaN logits"),
 ]
 
@@ -324,3 +327,17 @@ def test_rest_lists_good_plugins_beside_a_broken_one_and_rejects_it_with_422(bro
                 "boom at step 3"), e
     finally:
         srv.stop()
+
+
+def test_the_plugin_bench_runs_the_same_episode_both_ways():
+    """The measurement behind "the plugin path adds <= 2 %": both sides give the same summary, and
+    the registry is left as it was. (The 2 % bound itself is judged by the bench's own run,
+    ``python -m services.experiments.plugin_bench``: on a shared two-core machine the wall time of
+    a 50 ms episode varies by more than that from run to run.)"""
+    from services.experiments.plugin_bench import PLUGIN_NAME, measure
+
+    before = list(CONTROLLERS)
+    out = measure(repeats=2, map_spec="gen:random:16x16:0.1:seed=2", agents=16, steps=40)
+    assert out["same_results"] and out["tnct"] > 0 and out["ratio"] > 0 and out["lookup_once_ms"] > 0
+    assert len(out["walls_s"][PLUGIN_NAME]) == len(out["walls_s"]["local-astar"]) == 2
+    assert list(CONTROLLERS) == before and PLUGIN_NAME not in CONTROLLERS

@@ -17,7 +17,7 @@ masked to ``-inf`` by :func:`select_actions` (the paper's masked softmax), never
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -180,39 +180,48 @@ def _first_line(e: BaseException) -> str:
     return f"{type(e).__name__}: {text.splitlines()[0]}" if text else type(e).__name__
 
 
-def checked_logits(out, rows: int, who: str, rows_used: np.ndarray | None = None) -> np.ndarray:
+def _who(who) -> str:
+    return who() if callable(who) else who
+
+
+def checked_logits(out, rows: int, who: "str | Callable[[], str]", rows_used: np.ndarray | None = None) -> np.ndarray:
     """``out`` as float32 ``(rows, 5)`` logits, or :class:`ControllerError` saying what is wrong
-    with it (``who`` names the controller and the call). ``rows_used``: a bool mask of the rows
+    with it (``who`` names the controller and the call; a function giving the name is called only
+for an error, so the check costs a few microseconds a step). ``rows_used``: a bool mask of the rows
     that are read (the cloud's answered agents); only they are checked for NaN / ``+inf``."""
     try:
         arr = np.asarray(out)
     except Exception as e:  # noqa: BLE001 - anything the plugin returned
-        raise ControllerError(f"{who}: returned {type(out).__name__}, not an array ({_first_line(e)})") from None
+        raise ControllerError(f"{_who(who)}: returned {type(out).__name__}, not an array ({_first_line(e)})") from None
     if arr.shape == (rows,) and rows != 5:
-        raise ControllerError(f"{who}: returned shape {arr.shape} (actions?), expected ({rows}, 5) logits over the "
-                              f"5 actions (one_hot_logits(actions) turns actions into logits)")
+        raise ControllerError(f"{_who(who)}: returned shape {arr.shape} (actions?), expected ({rows}, 5) logits "
+                              f"over the 5 actions (one_hot_logits(actions) turns actions into logits)")
     if arr.shape != (rows, 5):
-        raise ControllerError(f"{who}: returned shape {arr.shape}, expected ({rows}, 5) logits over the 5 actions")
+        raise ControllerError(f"{_who(who)}: returned shape {arr.shape}, expected ({rows}, 5) logits "
+                              f"over the 5 actions")
     if arr.dtype.kind not in "fiu":
-        raise ControllerError(f"{who}: returned dtype {arr.dtype}, expected float logits")
+        raise ControllerError(f"{_who(who)}: returned dtype {arr.dtype}, expected float logits")
     arr = arr.astype(np.float32, copy=False)
     used = arr if rows_used is None else arr[rows_used]
-    bad = np.isnan(used) | (used == np.inf)
-    if bad.any():
+    total = float(used.sum())  # NaN or +inf iff an entry is NaN or +inf (-inf + inf is NaN): one pass
+    if total != total or total == np.inf:
+        bad = np.isnan(used) | (used == np.inf)
+        if not bad.any():  # huge finite logits whose sum overflowed: nothing wrong
+            return arr
         r = int(np.flatnonzero(bad.any(axis=1))[0])
         kind = "NaN" if np.isnan(used).any() else "+inf"
-        raise ControllerError(f"{who}: returned {kind} logits ({int(bad.sum())} entries, first in row {r})")
+        raise ControllerError(f"{_who(who)}: returned {kind} logits ({int(bad.sum())} entries, first in row {r})")
     return arr
 
 
-def call_checked(fn, arg, who: str):
+def call_checked(fn, arg, who: "str | Callable[[], str]"):
     """``fn(arg)``, an exception in it re-raised as one line :class:`ControllerError` (``who``)."""
     try:
         return fn(arg)
     except ControllerError:
         raise
     except Exception as e:  # noqa: BLE001 - a plugin may raise anything
-        raise ControllerError(f"{who}: raised {_first_line(e)}") from None
+        raise ControllerError(f"{_who(who)}: raised {_first_line(e)}") from None
 
 
 def masked(logits: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -213,7 +213,8 @@ def _probe_edge(where: str, cls: type) -> None:
     except ControllerError as e:
         raise PluginError(f"{where}: on a 4x4 test map, {str(e).split(': ', 1)[-1]}") from None
     except Exception as e:  # noqa: BLE001 - the constructor or reset of a plugin may raise anything
-        raise PluginError(f"{where}: edge class {cls.__qualname__} fails on a 4x4 test map ({_first_line(e)})") from None
+        raise PluginError(f"{where}: edge class {cls.__qualname__} fails on a 4x4 test map "
+                          f"({_first_line(e)})") from None
 
 
 def load_plugin(ep: EntryPoint) -> ControllerSpec:

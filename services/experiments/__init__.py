@@ -1,0 +1,1 @@
+"""Experiments: grids, statistics, verdicts, reports, figures and the benches, run through the one sweep runner."""
