@@ -140,7 +140,8 @@ class CloudController(Protocol):
     ``view.answer`` are sent, one DL packet per answered agent carrying its own row and those of
     the peers it reported. With ``mode = "override"`` the DL carries actions (the row's argmax,
     one byte per agent) that replace the local choice; with ``mode = "residual"`` it carries the
-    row as quantized logits (one byte per action) added to the edge's local logits. A DL that
+    row as logits (shifted so the row's maximum is 0, floored at -32, int8 per action plus a
+    float32 scale per row: 72 bit per agent) added to the edge's local logits. A DL that
     misses its deadline, or is lost, leaves the local logits alone. Returned rows must be finite
     or ``-inf`` (a residual: finite); a wrong shape, NaN or an exception ends the run with a
     one-line :class:`ControllerError` naming the controller.
