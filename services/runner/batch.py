@@ -96,7 +96,7 @@ class BatchRun:
     def step(self) -> StepRecord:
         t0 = time.perf_counter()
         obs = self.env.observe()
-        logits = self.edge.act(obs)
+        logits = edge_core.local_logits(self.edge, obs)  # checked: a plugin's bad return is one line
         link_step = self.exchange(obs, logits)
         if link_step is not None:
             logits = link_step.final_logits
