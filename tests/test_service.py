@@ -130,15 +130,17 @@ def test_cloud_fault_falls_back_to_local_and_resumes(tmp_path):
             seen["restarted"] = True
             launch.start_cloud()
 
-    cfg = RunConfig(mode="service", agents=16, steps=40, seed=4, edge_processes=2, tpkt=0.08,
+    # 66 steps after the restart (5.3 s at T_pkt 80 ms): a cold cloud start (numba's cached kernels,
+    # the bus session) takes about 1 s on an idle 2-core machine and several on a loaded one.
+    cfg = RunConfig(mode="service", agents=16, steps=80, seed=4, edge_processes=2, tpkt=0.08,
                     controller="reserve-astar", rch=1.0, channel="ideal")
     s = run_service(cfg, run_dir=tmp_path / "svc", faults=faults)
-    assert s["steps"] == 40
+    assert s["steps"] == 80
     events = [(f["process"], f["event"]) for f in s["faults"]]
     assert ("cloud", "leave") in events and ("cloud", "join") in events
     conn = {r["t"]: r["connected"] for r in s["series"]}
     assert all(conn[t] == 0 for t in range(8, 13))  # cloud down: local control only
-    assert any(conn[t] > 0 for t in range(25, 40))  # DL resumed after the restart
+    assert any(conn[t] > 0 for t in range(25, 80))  # DL resumed after the restart
     moved_while_down = sum(r["moved"] for r in s["series"] if 8 <= r["t"] < 13)
     assert moved_while_down > 0
     assert s["packets"]["lost_deadline"] > 0

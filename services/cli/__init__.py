@@ -7,9 +7,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-
-class UsageError(ValueError):
-    """A bad flag value or input file; printed as one line, exit code 2."""
+from services.cli.errors import UsageError  # noqa: F401  (re-exported: `from services.cli import UsageError`)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -6,7 +6,7 @@ import json
 
 
 def cmd_bench_env(args: argparse.Namespace) -> int:
-    from services.cli import UsageError
+    from services.cli.errors import UsageError
     from services.experiments.sim_bench import default_maps_dir
     from services.envs.bench import bench_env, format_row
 

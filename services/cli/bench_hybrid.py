@@ -49,7 +49,7 @@ def _log(line: str) -> None:
 
 def parse_agents_rch(agents_text: str, rch_text: str) -> tuple[tuple[int, ...], tuple[float, ...]]:
     """``--agents`` and ``--rch`` of a grid bench: positive integers and values in [0, 1]."""
-    from services.cli import UsageError
+    from services.cli.errors import UsageError
 
     try:
         agents = tuple(int(s) for s in agents_text.split(",") if s)
@@ -65,7 +65,7 @@ def parse_agents_rch(agents_text: str, rch_text: str) -> tuple[tuple[int, ...], 
 
 def _check(args) -> tuple:
     """The parsed flags: (maps, agents, rch, parts, seeds, allocator N); a bad one is a UsageError naming it."""
-    from services.cli import UsageError
+    from services.cli.errors import UsageError
     from services.mapf.maps import resolve_map
     from services.runner.config import CHANNELS
 
@@ -98,7 +98,7 @@ def _check(args) -> tuple:
 
 
 def cmd_bench_hybrid(args: argparse.Namespace) -> int:
-    from services.cli import UsageError
+    from services.cli.errors import UsageError
     from services.experiments.grids import hybrid_jobs
     from services.experiments.hybrid import checkpoints, report, run_hybrid
     from services.experiments.reports import hybrid_tables

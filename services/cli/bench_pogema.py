@@ -8,7 +8,7 @@ import json
 
 
 def _parse(args):
-    from services.cli import UsageError
+    from services.cli.errors import UsageError
     from services.experiments.pogema import CONTROLLERS, SETS
 
     sets = [s for s in args.sets.split(",") if s]
@@ -35,7 +35,7 @@ def _parse(args):
 
 
 def cmd_bench_pogema(args) -> int:
-    from services.cli import UsageError
+    from services.cli.errors import UsageError
     from services.experiments.pogema import PogemaBenchError, pogema_table, run_pogema
     from services.experiments.pogema_ref import load_pogema
 

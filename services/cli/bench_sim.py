@@ -10,7 +10,7 @@ from services.experiments import sim_bench
 
 
 def cmd_bench_sim(args: argparse.Namespace) -> int:
-    from services.cli import UsageError
+    from services.cli.errors import UsageError
 
     if args.repeats < 1:
         raise UsageError(f"repeats: must be >= 1, got {args.repeats}")

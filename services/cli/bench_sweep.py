@@ -21,7 +21,7 @@ DEFAULT_MAPS = BENCH_MAPS
 
 
 def cmd_bench_sweep(args) -> int:
-    from services.cli import UsageError
+    from services.cli.errors import UsageError
     from services.cli.bench_hybrid import parse_agents_rch
     from services.experiments.backends import compare_backends
     from services.mapf.maps import resolve_map

@@ -1,5 +1,5 @@
 """Service-mode process entry points: ``cdc world|edge|channel|cloud`` (the role processes,
-:mod:`services.runner.roles`) and ``cdc launch`` (router and every process of one experiment)."""
+:mod:`services.roles`) and ``cdc launch`` (router and every process of one experiment)."""
 from __future__ import annotations
 
 import argparse
@@ -16,27 +16,27 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_world(args) -> int:
-    from services.runner.roles import run_world_role
+    from services.roles import run_world_role
 
     run_world_role(args.config, args.endpoint, args.run_id, args.bus_config)
     return 0
 
 
 def cmd_edge(args) -> int:
-    from services.runner.roles import run_edge_role
+    from services.roles import run_edge_role
 
     return run_edge_role(args.config, args.endpoint, args.run_id, args.edge_index, args.agents, args.bus_config)
 
 
 def cmd_channel(args) -> int:
-    from services.runner.roles import run_channel_role
+    from services.roles import run_channel_role
 
     run_channel_role(args.config, args.endpoint, args.run_id, args.bus_config)
     return 0
 
 
 def cmd_cloud(args) -> int:
-    from services.runner.roles import run_cloud_role
+    from services.roles import run_cloud_role
 
     run_cloud_role(args.config, args.endpoint, args.run_id, args.bus_config)
     return 0
