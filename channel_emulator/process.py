@@ -17,7 +17,7 @@ from services.bus.inbox import StepInbox
 from services.bus.keys import edge_partition
 from services.bus.node import Node
 from services.bus.schemas import Kind
-from services.bus.timing import StepTiming, sleep_until
+from services.bus.timing import EmuClock, StepTiming, sleep_until
 from services.mapf.grid import Grid
 
 
@@ -66,7 +66,9 @@ class ChannelLoop:
         # (msg, recv_ns) by kind and step; the open step's messages are held too: each stage takes its own
         self.inbox = StepInbox(hold_current=True)
         self._ul_late = False  # whether the step's ULs included a late one (counted in ul_late_steps)
-        self.stats = {"steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0,
+        self.clock = EmuClock()  # the step's emulated clock (time dilation) and the channel's work's CPU / wall
+        self._prev_t: int | None = None
+        self.stats = {"dilation_misses": 0, "steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0,
                       "cloud_late_steps": 0, "grants_late_steps": 0, "late_steps": [],
                       "exchanges": {"attempted": 0, "delivered": 0, "lost_fbl": 0, "lost_deadline": 0}}
 
@@ -80,6 +82,7 @@ class ChannelLoop:
         except _Quit:
             pass
         self.stats.update(self.core.link_totals())
+        self.stats["work_cpu_s"], self.stats["work_wall_s"] = self.clock.cpu_s, self.clock.wall_s
         self.stats["bad_messages"] = self.node.bad_messages
         self.stats["late_messages"] = self.inbox.late_total
         self.stats["unused_messages"] = dict(self.inbox.unused)  # e.g. UL batches after their UL window
@@ -104,13 +107,23 @@ class ChannelLoop:
         inbox = self.inbox
         inbox.wait_until(None, lambda: inbox.earliest(Kind.STATE) is not None, self._pump)
         t = inbox.earliest(Kind.STATE)
-        st, _ = inbox.take(Kind.STATE, t)
+        st, recv_ns = inbox.take(Kind.STATE, t)
+        self._late_dl_plan()
         inbox.begin(t)
         t0 = int(st["t0"])
-        ul_ids, ul_rbs = self.core.begin(t, np.asarray(st["pos"], np.int64))
-        self.node.publish(self.keys.grants, Kind.GRANTS, t=t, ul_ids=ul_ids, ul_rbs=ul_rbs)
+        if self.timing.emulated:  # the state left the world at the step's start (emulated 0)
+            self.clock.begin(t, self.timing.arrival_s(0.0, t0, recv_ns), self.timing.tpkt)
+        with self.clock.work():
+            ul_ids, ul_rbs = self.core.begin(t, np.asarray(st["pos"], np.int64))
+        emu = {"emu_s": self.clock.now, "sent_ns": time.time_ns()} if self.timing.emulated else {}
+        self.node.publish(self.keys.grants, Kind.GRANTS, t=t, ul_ids=ul_ids, ul_rbs=ul_rbs, **emu)
+        self._prev_t = t
         ul_deadline = self.timing.deadline_ns(t0, "ul")
-        if len(ul_ids) and ul_deadline is not None and time.time_ns() > ul_deadline:
+        if self.timing.emulated:
+            grants_late = not self.timing.on_time(self.clock.now, "ul")
+        else:
+            grants_late = ul_deadline is not None and time.time_ns() > ul_deadline
+        if len(ul_ids) and grants_late:
             # Grants after the UL deadline: the edges have already acted locally and send nothing.
             # A missed step, counted (it used to pass as a step without any exchange).
             self.stats["grants_late_steps"] += 1
@@ -125,26 +138,49 @@ class ChannelLoop:
         late: set[int] = set()
         got: set[int] = set()
         last_arrival = 0
+        last_emu = 0.0  # (time dilation) the last UL's emulated arrival
+        emulated = self.timing.emulated
 
         def every_live_edge_sent() -> bool:
-            nonlocal last_arrival
+            nonlocal last_arrival, last_emu
             for msg, recv_ns in self.inbox.take_all(Kind.ULB, t):
                 got.add(int(msg["edge"]))
                 arrive = recv_ns + int(self.timing.air_s * 1e9)
                 last_arrival = max(last_arrival, arrive)
                 batch = self._ul_batch(msg, recv_ns)
                 packets.update(batch)
-                if ul_deadline is not None and arrive > ul_deadline:
+                if emulated:
+                    emu = self._arrival(msg, recv_ns) + self.timing.air_s
+                    last_emu = max(last_emu, emu)
+                    if not self.timing.on_time(emu, "ul"):
+                        late.update(batch)
+                elif ul_deadline is not None and arrive > ul_deadline:
                     late.update(batch)
             return {k for k in want if f"edge/{k}" in self.node.alive()} <= got
 
-        self.inbox.wait_until(ul_deadline, every_live_edge_sent, self._pump)
-        if not self.timing.lockstep and last_arrival:
+        done = self.inbox.wait_until(ul_deadline, every_live_edge_sent, self._pump)
+        if emulated:  # the channel waited for the last UL, or for the UL deadline
+            self.clock.arrive(min(last_emu, self.timing.deadline_s("ul")) if done else self.timing.deadline_s("ul"))
+        elif not self.timing.lockstep and last_arrival:
             sleep_until(min(last_arrival, ul_deadline))
         self._ul_late = bool(late)
         if late:
             self.stats["ul_late_steps"] += 1
-        return self.core.uplink(t, packets, late)
+        with self.clock.work():
+            return self.core.uplink(t, packets, late)
+
+    def _arrival(self, msg: dict, recv_ns: int) -> float:
+        """A message's emulated arrival (time dilation; ``emu_s`` and ``sent_ns`` from its sender)."""
+        return self.timing.arrival_s(float(msg.get("emu_s", 0.0)), int(msg.get("sent_ns", recv_ns)), recv_ns)
+
+    def _late_dl_plan(self) -> None:
+        """(Time dilation) the last step's DL batch from the cloud, if it came after its wall
+        window: on time on the emulated clock means K was too small for this host."""
+        if self._prev_t is None or not self.timing.emulated:
+            return
+        for msg, recv_ns in self.inbox.take_all(Kind.DLTX, self._prev_t):
+            if self.timing.on_time(self._arrival(msg, recv_ns), "cloud"):
+                self.stats["dilation_misses"] += 1
 
     def _ul_batch(self, msg: dict, recv_ns: int) -> dict[int, bytes]:
         """A UL batch's packets from agents its edge hosts (its latency recorded)."""
@@ -164,6 +200,8 @@ class ChannelLoop:
         late: dict[int, bytes] = {}
         for msg, recv_ns in self.inbox.take_all(Kind.ULB, t):
             late.update(self._ul_batch(msg, recv_ns))
+            if self.timing.emulated and self.timing.on_time(self._arrival(msg, recv_ns) + self.timing.air_s, "ul"):
+                self.stats["dilation_misses"] += 1  # after the wall window, on time emulated: K too small
         if late and self.core.uplink_late(late) and not self._ul_late:
             self._ul_late = True
             self.stats["ul_late_steps"] += 1
@@ -174,7 +212,10 @@ class ChannelLoop:
         if "cloud" not in self.node.alive():
             return None, None
         sent = time.time_ns()
-        self.node.publish(self.keys.ulrx, Kind.ULRX, t=t, packets=delivered, answer=answer, sent_ns=sent)
+        emulated = self.timing.emulated
+        sent_emu = self.clock.now
+        emu = {"emu_s": sent_emu} if emulated else {}
+        self.node.publish(self.keys.ulrx, Kind.ULRX, t=t, packets=delivered, answer=answer, sent_ns=sent, **emu)
         cloud_deadline = self.timing.deadline_ns(t0, "cloud")
         dl_packets = scores = None
 
@@ -183,14 +224,21 @@ class ChannelLoop:
             item = self.inbox.take(Kind.DLTX, t)
             if item is not None:
                 msg, recv_ns = item
-                self.stats["cloud_latency_s"].append((recv_ns - sent) / 1e9)
-                if cloud_deadline is None or recv_ns <= cloud_deadline:
+                if emulated:
+                    arrival = self.clock.arrive(self._arrival(msg, recv_ns))
+                    self.stats["cloud_latency_s"].append(arrival - sent_emu)
+                    on_time = self.timing.on_time(arrival, "cloud")
+                else:
+                    self.stats["cloud_latency_s"].append((recv_ns - sent) / 1e9)
+                    on_time = cloud_deadline is None or recv_ns <= cloud_deadline
+                if on_time:
                     dl_packets = {int(a): b for a, b in msg["packets"].items()}
                     scores = _scores(msg.get("scores"), self.cfg.agents)
                 return True
             return "cloud" not in self.node.alive()
 
-        self.inbox.wait_until(cloud_deadline, answered_or_gone, self._pump)
+        if not self.inbox.wait_until(cloud_deadline, answered_or_gone, self._pump) and emulated:
+            self.clock.arrive(self.timing.deadline_s("cloud"))
         if dl_packets is None and len(answer):
             self.stats["cloud_late_steps"] += 1
         return dl_packets, scores
@@ -198,15 +246,19 @@ class ChannelLoop:
     def _downlink(self, t: int, want: set[int], dl_packets: dict | None, scores=None) -> None:
         """DL FBL draws, one DL batch per granted edge, the step's counts and record."""
         self._ul_after_window(t)
-        out = self.core.downlink(t, dl_packets, scores=scores)
-        if not self.timing.lockstep:
+        with self.clock.work():
+            out = self.core.downlink(t, dl_packets, scores=scores)
+        if self.timing.emulated:
+            self.clock.now += self.timing.air_s  # the DL's air time, on the emulated clock
+        elif not self.timing.lockstep:
             time.sleep(self.timing.air_s)
         per_edge: dict[int, dict] = {k: {} for k in want}
         for a, b in out.items():
             per_edge.setdefault(int(self.edge_of[a]), {})[a] = b
         now = time.time_ns()
+        emu = {"emu_s": self.clock.now} if self.timing.emulated else {}
         for k, pk in per_edge.items():
-            self.node.publish(self.keys.dl(k), Kind.DL, t=t, packets=pk, sent_ns=now, deliver_ns=now)
+            self.node.publish(self.keys.dl(k), Kind.DL, t=t, packets=pk, sent_ns=now, deliver_ns=now, **emu)
         counts = self.core.step_counts()
         for k2 in self.stats["exchanges"]:
             self.stats["exchanges"][k2] += counts["exchanges"].get(k2, 0)

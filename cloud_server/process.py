@@ -15,6 +15,7 @@ import numpy as np
 from services.bus.inbox import POLL_S, StepInbox
 from services.bus.node import Node
 from services.bus.schemas import Kind
+from services.bus.timing import EmuClock, StepTiming
 from services.mapf.grid import Grid
 from services.mapf.heuristics import DistanceCache
 
@@ -27,9 +28,13 @@ def subscriptions(keys) -> tuple[str, ...]:
 
 
 def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, steps: int,
-              hidden_dim: int = 0) -> dict:
+              hidden_dim: int = 0, timing: StepTiming | None = None) -> dict:
     """``hidden_dim``: d_h of the hidden states the edges upload (0: their controller has none);
-    the belief keeps the last delivered one per agent, as batch mode's link does."""
+    the belief keeps the last delivered one per agent, as batch mode's link does. ``timing``:
+    with time dilation, the DL batch carries its emulated send time (the delivered UL's emulated
+    arrival plus the plan's CPU time) and ``compute_s`` is that CPU time."""
+    emulated = timing is not None and timing.emulated
+    clock = EmuClock()  # (time dilation) the cloud's emulated clock: it plans one step at a time
     keys = node.keys
     _warm(controller)
     controller.reset(grid, num_agents, DistanceCache(grid), seed)
@@ -42,7 +47,7 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
     node.announce("cloud")
     # A step is planned once both its goals and the channel's delivered UL are in, earliest first.
     inbox = StepInbox(hold_current=True)
-    stats = {"steps": 0, "compute_s": [], "bad_ul": 0}
+    stats = {"steps": 0, "compute_s": [], "bad_ul": 0, "work_cpu_s": 0.0, "work_wall_s": 0.0}
     while True:
         item = node.get(POLL_S)
         if item is None:
@@ -51,11 +56,12 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
         if kind == Kind.CONTROL and msg["cmd"] == "quit":
             break
         if kind in (Kind.GOALS, Kind.ULRX):
+            msg["_recv_ns"] = recv_ns
             inbox.put(kind, int(msg["t"]), msg)
         for t in inbox.ready(Kind.ULRX, Kind.GOALS):
             m, goals = inbox.take(Kind.ULRX, t), np.asarray(inbox.take(Kind.GOALS, t)["goals"], np.int64)
             inbox.begin(t)
-            c0 = time.perf_counter()
+            c0, cpu0 = time.perf_counter(), time.thread_time()
             ul = {int(a): b for a, b in m["packets"].items()}
             reported, bad = belief.update(t, ul, grid.width)
             answer = np.zeros(num_agents, bool)
@@ -63,9 +69,19 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
             answer[ans[(ans >= 0) & (ans < num_agents)]] = True
             view = belief.view(t, goals, reported, answer)
             out, scores = dl_batch(t, controller, view, ul_peers(ul))
-            compute = time.perf_counter() - c0
+            compute, cpu = time.perf_counter() - c0, time.thread_time() - cpu0
+            stats["work_cpu_s"] += cpu
+            stats["work_wall_s"] += compute
+            emu = {}
+            if emulated:  # the plan starts when the delivered UL arrives (the goals came at the step's start)
+                compute = cpu
+                recv = m["_recv_ns"]
+                clock.begin(t, timing.arrival_s(float(m.get("emu_s", 0.0)), int(m.get("sent_ns", recv)), recv),
+                            timing.tpkt)
+                clock.charge(cpu)
+                emu["emu_s"] = clock.now
             node.publish(keys.dltx, Kind.DLTX, t=t, packets=out, compute_s=compute, sent_ns=time.time_ns(),
-                         scores=None if scores is None else scores.tolist())
+                         scores=None if scores is None else scores.tolist(), **emu)
             stats["compute_s"].append(compute)
             stats["bad_ul"] += bad
             stats["steps"] += 1

@@ -26,6 +26,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--cloud-mode", choices=["none", "override", "residual"], default="none")
     p.add_argument("--tpkt", type=float, required=True)
     p.add_argument("--air-s", type=float, default=1e-3)
+    p.add_argument("--time-dilation", type=float, default=None)
     p.add_argument("--lockstep", action="store_true")
     p.add_argument("--bus-config", default=None)
     return p.parse_args(argv)
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError, KeyError, ImportError, AttributeError) as e:
         print(f"edge: error: {e}", file=sys.stderr)
         return 2
-    timing = StepTiming(tpkt=args.tpkt, lockstep=args.lockstep, air_s=args.air_s)
+    timing = StepTiming(tpkt=args.tpkt, lockstep=args.lockstep, air_s=args.air_s, dilation=args.time_dilation)
     session = open_session(BusConfig(mode="client", connect=[args.endpoint], config_file=args.bus_config))
     node = Node(session, Keys(args.run_id), "edge")
 

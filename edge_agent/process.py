@@ -29,10 +29,10 @@ import time
 
 import numpy as np
 
-from services.bus.inbox import CURRENT, FUTURE, POLL_S, StepInbox
+from services.bus.inbox import CURRENT, FUTURE, LATE, POLL_S, StepInbox
 from services.bus.node import Node
 from services.bus.schemas import Kind
-from services.bus.timing import StepTiming
+from services.bus.timing import EmuClock, StepTiming
 from services.mapf.grid import Grid
 from services.mapf.fields import FieldCache
 
@@ -85,21 +85,24 @@ class EdgeLoop:
         self.inbox = StepInbox()
         self.quit = False
         self.steps_limit: int | None = None
+        # the open step's emulated clock (time dilation: CPU-time accounting, services/bus/timing.py)
+        self.clock = EmuClock()
         self.stats = {"steps": 0, "ul_sent": 0, "dl_applied": 0, "dl_late": 0, "dl_missing": 0, "compute_s": [],
                       "dl_latency_s": [], "obs_latency_s": [], "late_messages": 0, "ul_after_deadline": 0,
-                      "handler_cpu_s": 0.0}
+                      "handler_cpu_s": 0.0, "handler_wall_s": 0.0, "dilation_misses": 0}
         if self.d2d:
             self.stats.update({"d2d_sent": 0, "d2d_heard": 0, "d2d_needed": 0, "d2d_missing": 0, "d2d_late": 0,
                                "d2d_bad": 0, "d2d_wait_s": []})
 
     # ------------------------------------------------------------ bus side (callback thread)
     def on_message(self, kind: str, msg: dict, recv_ns: int) -> None:
-        c0 = time.thread_time()
+        c0, w0 = time.thread_time(), time.perf_counter()
         try:
             self._on_message(kind, msg, recv_ns)
         finally:
             self.stats["late_messages"] = self.inbox.late_total
             self.stats["handler_cpu_s"] += time.thread_time() - c0
+            self.stats["handler_wall_s"] += time.perf_counter() - w0
 
     def _on_message(self, kind: str, msg: dict, recv_ns: int) -> None:
         with self.cond:
@@ -114,8 +117,14 @@ class EdgeLoop:
                 self._start(msg, t)
             elif kind == Kind.D2D:
                 self._on_d2d(msg, t)
-            elif self.inbox.put(kind, t, msg) == CURRENT:  # (a later step's: held; a closed one's: late)
-                self._advance(kind, msg)
+            else:
+                where = self.inbox.put(kind, t, msg)  # (a later step's: held; a closed one's: late)
+                if where == CURRENT:
+                    self._advance(kind, msg)
+                elif where == LATE and self.timing.emulated and kind in (Kind.GRANTS, Kind.DL) \
+                        and self.timing.on_time(self._arrival(msg), "ul" if kind == Kind.GRANTS else "dl"):
+                    # after the wall window, yet on time on the emulated clock: K too small here
+                    self.stats["dilation_misses"] += 1
 
     def _start(self, msg: dict, t: int) -> None:
         if not self.inbox.newer(t):
@@ -127,10 +136,15 @@ class EdgeLoop:
         t0 = int(msg["t0"])
         self.stats["obs_latency_s"].append((msg["_recv_ns"] - t0) / 1e9)
         obs = msg["obs"]
-        c0 = time.perf_counter()
+        if self.timing.emulated:  # the observations left the world at the step's start (emulated 0)
+            self.clock.begin(t, self.timing.arrival_s(0.0, t0, msg["_recv_ns"]), self.timing.tpkt)
+        c0, cpu0 = time.perf_counter(), time.thread_time()
         local = self.controller.act(obs)
         hidden = core.d2d_hidden(self.controller, obs) if self.d2d else None
-        st = _Step(t, t0, obs, local, time.perf_counter() - c0, hidden)
+        cpu = time.thread_time() - cpu0
+        self.clock.charge(cpu)
+        # (with dilation the compute charged is the CPU time: what it costs on a core of its own)
+        st = _Step(t, t0, obs, local, cpu if self.timing.emulated else time.perf_counter() - c0, hidden)
         if hidden is not None:
             self._send_d2d(st)
             st.heard = {src: (ids, h) for src, ids, h in self.inbox.take_all(Kind.D2D, t)}
@@ -201,9 +215,18 @@ class EdgeLoop:
             missing = {e for e in missing if f"edge/{e}" in alive}
         return not missing
 
+    def _arrival(self, msg: dict) -> float:
+        """A message's emulated arrival (time dilation; ``emu_s`` and ``sent_ns`` from its sender)."""
+        recv = msg["_recv_ns"]
+        return self.timing.arrival_s(float(msg.get("emu_s", 0.0)), int(msg.get("sent_ns", recv)), recv)
+
     def _send_ul(self, st: _Step) -> None:
         ul_deadline = self.timing.deadline_ns(st.t0, "ul")
-        if ul_deadline is not None and time.time_ns() > ul_deadline:
+        if self.timing.emulated:
+            past = not self.timing.on_time(self.clock.now, "ul")
+        else:
+            past = ul_deadline is not None and time.time_ns() > ul_deadline
+        if past:
             # Past the UL deadline (a loaded edge got to its grants late): the UL could never reach
             # the channel in time and no DL will answer it, so act locally now, as the time keeper
             # would have, instead of sending it and waiting on till the DL deadline.
@@ -222,9 +245,12 @@ class EdgeLoop:
                 self.stats["d2d_wait_s"].append((time.time_ns() - st.granted_ns) / 1e9)
                 if missing:
                     self.d2d_unheard = (st.t, st.sources - set(st.heard))
+        cpu0 = time.thread_time()
         pk = core.ul_packets(st.obs, st.granted, st.hidden, self.grid.width, heard)
+        self.clock.charge(time.thread_time() - cpu0)
+        emu = {"emu_s": self.clock.now} if self.timing.emulated else {}
         self.node.publish(self.keys.ulb(self.edge_index), Kind.ULB, t=st.t, edge=self.edge_index, packets=pk,
-                          sent_ns=time.time_ns())
+                          sent_ns=time.time_ns(), **emu)
         self.stats["ul_sent"] += len(pk)
         st.stage = "dl"
         st.deadline = self.timing.deadline_ns(st.t0, "dl")
@@ -238,6 +264,8 @@ class EdgeLoop:
     def _advance(self, kind: str, msg: dict) -> None:
         st = self.cur
         if kind == Kind.GRANTS and st.stage == "grants":
+            if self.timing.emulated:
+                self.clock.arrive(self._arrival(msg))
             granted = np.isin(st.obs.agent_ids, np.asarray(msg["ul_ids"], np.int64))
             if not granted.any():
                 self._finish(st, st.local)
@@ -257,13 +285,19 @@ class EdgeLoop:
             recv = msg["_recv_ns"]
             arrive = max(int(msg.get("deliver_ns", recv)), recv)
             self.stats["dl_latency_s"].append((recv - int(msg.get("sent_ns", recv))) / 1e9)
-            if st.deadline is not None and arrive > st.deadline:
+            if self.timing.emulated:
+                late = not self.timing.on_time(self.clock.arrive(self._arrival(msg)), "dl")
+            else:
+                late = st.deadline is not None and arrive > st.deadline
+            if late:
                 self.stats["dl_late"] += 1
                 self._finish(st, st.local, dl_late=1)
                 return
+            cpu0 = time.thread_time()
             pk_dl = {int(a): b for a, b in msg["packets"].items() if int(a) in self.hosted}
             cloud, delivered = core.dl_logits(st.obs, pk_dl, self.cloud_mode)
             final = core.final_logits(st.local, cloud, delivered, self.cloud_mode)
+            self.clock.charge(time.thread_time() - cpu0)
             self.stats["dl_applied"] += int(delivered.sum())
             self._finish(st, final, dl_ok=st.obs.agent_ids[delivered])
 
@@ -271,6 +305,8 @@ class EdgeLoop:
         """Close the open step without the message it waits for (its deadline passed, or
         ``newer``: the next step's observations came)."""
         st = self.cur
+        if self.timing.emulated and not newer:  # the wall deadline passed: so did the emulated one
+            self.clock.arrive(self.timing.deadline_s({"grants": "ul"}.get(st.stage, st.stage)))
         if st.stage == "d2d" and not newer:  # d2d deadline: the UL goes out, unheard peers as zeros
             self._send_ul(st)
         elif st.stage == "dl":
@@ -280,11 +316,14 @@ class EdgeLoop:
             self._finish(st, st.local)
 
     def _finish(self, st: _Step, logits: np.ndarray, dl_ok: np.ndarray | None = None, dl_late: int = 0) -> None:
+        cpu0 = time.thread_time()
         actions = core.select(self.seed, st.obs, logits, self.controller.sample)
+        self.clock.charge(time.thread_time() - cpu0)
+        emu = {"emu_s": self.clock.now} if self.timing.emulated else {}
         self.node.publish(self.keys.intent(self.edge_index), Kind.INTENT, t=st.t, edge=self.edge_index,
                           ids=st.obs.agent_ids, actions=actions,
                           dl_ok=dl_ok if dl_ok is not None else _NO_IDS, compute_s=st.compute, dl_late=dl_late,
-                          sent_ns=time.time_ns())
+                          sent_ns=time.time_ns(), **emu)
         self.stats["compute_s"].append(st.compute)
         self.stats["steps"] += 1
         self.cur = None

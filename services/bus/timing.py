@@ -17,6 +17,14 @@ intent at the world   ``intent`` = 0.95      a missing intent is "stay"
 Air time: every UL and DL packet is delivered ``air_s`` (the radio slot, the FBL codeword
 duration) after it was handed to the channel. With ``lockstep`` there are no deadlines: every
 stage waits for all the inputs it expects from live processes.
+
+Time dilation (``dilation`` = K, docs/scale.md "Time dilation"): the emulated clock runs K times
+slower than wall time. Every wall-clock wait and deadline above is stretched by K (a step lasts
+K x ``tpkt`` of wall time), and whether a message met its deadline is decided on the emulated
+clock: each message carries ``emu_s``, the emulated time (seconds since the step's start) at
+which it was sent; it arrives at ``emu_s + wall transit / K`` (+ ``air_s`` on the air), and a
+role's own work moves its clock on by the CPU time that work took (:class:`EmuClock`), whatever
+the wall time was. ``dilation=None``: no emulated clock, deadlines on wall time (as before).
 """
 from __future__ import annotations
 
@@ -34,14 +42,93 @@ class StepTiming:
     intent: float = 0.95
     air_s: float = 1e-3
     lockstep: bool = False
+    dilation: float | None = None  # K (>0): emulated clock K x slower than wall; None: wall time
+
+    @property
+    def k(self) -> float:
+        """Wall seconds per emulated second (1.0 without dilation)."""
+        return float(self.dilation) if self.dilation is not None else 1.0
+
+    @property
+    def emulated(self) -> bool:
+        """Whether deadlines are decided on the emulated clock (CPU-time accounting)."""
+        return self.dilation is not None and not self.lockstep
+
+    @property
+    def period_ns(self) -> int:
+        """One step in wall nanoseconds."""
+        return int(self.tpkt * self.k * 1e9)
 
     def deadline_ns(self, t0_ns: int, which: str) -> int | None:
+        """The wall-clock deadline of ``which`` (stretched by K under dilation); None in lockstep."""
         if self.lockstep:
             return None
-        return t0_ns + int(getattr(self, which) * self.tpkt * 1e9)
+        return t0_ns + int(getattr(self, which) * self.tpkt * self.k * 1e9)
+
+    def deadline_s(self, which: str) -> float:
+        """The emulated deadline of ``which``, in seconds after the step's start."""
+        return getattr(self, which) * self.tpkt
+
+    def arrival_s(self, emu_s: float, sent_ns: int, recv_ns: int) -> float:
+        """The emulated arrival of a message sent at emulated ``emu_s`` (wall ``sent_ns``) and
+        received at wall ``recv_ns``: its bus transport charged as wall latency / K."""
+        return float(emu_s) + max(0, recv_ns - sent_ns) / 1e9 / self.k
+
+    def on_time(self, arrival_s: float, which: str) -> bool:
+        return arrival_s <= self.deadline_s(which) + 1e-9
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("tpkt", "d2d", "ul", "cloud", "dl", "intent", "air_s", "lockstep")}
+        return {k: getattr(self, k) for k in ("tpkt", "d2d", "ul", "cloud", "dl", "intent", "air_s", "lockstep",
+                                              "dilation")}
+
+
+class EmuClock:
+    """One role's emulated clock within a step (seconds since the step's start): it waits for
+    what arrives (:meth:`arrive`) and moves on by the CPU time of its own work (:meth:`charge`,
+    or :meth:`work` around the work). Also sums the work's CPU and wall time, the contention
+    figures of the run's timing report (wall / CPU > 1: the work waited for a core)."""
+
+    __slots__ = ("now", "cpu_s", "wall_s", "t")
+
+    def __init__(self):
+        self.now = 0.0
+        self.cpu_s = 0.0
+        self.wall_s = 0.0
+        self.t: int | None = None
+
+    def begin(self, t: int, at_s: float, tpkt: float) -> None:
+        """Step ``t``'s clock starts when its first input arrives (``at_s``), or when this role
+        finished the step before, if that was later (a role works one step at a time)."""
+        carry = self.now - (t - self.t) * tpkt if self.t is not None else 0.0
+        self.now, self.t = max(float(at_s), carry), t
+
+    def arrive(self, at_s: float) -> float:
+        self.now = max(self.now, float(at_s))
+        return self.now
+
+    def charge(self, cpu_s: float, wall_s: float = 0.0) -> None:
+        self.now += cpu_s
+        self.cpu_s += cpu_s
+        self.wall_s += wall_s
+
+    def work(self) -> "_Work":
+        return _Work(self)
+
+
+class _Work:
+    __slots__ = ("clock", "c0", "w0", "cpu_s")
+
+    def __init__(self, clock: EmuClock):
+        self.clock = clock
+
+    def __enter__(self):
+        self.c0, self.w0 = time.thread_time(), time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self.cpu_s = time.thread_time() - self.c0
+        self.clock.charge(self.cpu_s, time.perf_counter() - self.w0)
+        return False
 
 
 SPIN_S = 0.002

@@ -35,6 +35,9 @@ def add_run_flags(p: argparse.ArgumentParser, mode_default: str = "batch") -> No
     p.add_argument("--tpkt", type=float, default=d.tpkt, help="service mode: control-step duration (s)")
     p.add_argument("--lockstep", action="store_true", help="service mode: no deadlines; reproduces batch mode")
     p.add_argument("--edge-processes", type=int, default=d.edge_processes)
+    p.add_argument("--time-dilation", default=None, metavar="K|auto",
+                   help="service mode: emulated clock K x slower than wall time, compute charged as CPU time "
+                        "(auto: K from the scale model and this host; docs/scale.md)")
     p.add_argument("--record", default=None, metavar="PATH", help="write an MCAP recording")
     p.add_argument("--record-bus", action="store_true",
                    help="service mode: also record every raw bus message (/bus/<key>); default /world/*, /mac/*")
@@ -59,7 +62,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      eps_side=args.eps_side, eps_back=args.eps_back, scheduler=args.scheduler, rch=args.rch,
                      channel=args.channel, radio=parse_radio_overrides(args.radio), tau_ms=args.tau_ms,
                      tpkt=args.tpkt, lockstep=args.lockstep, edge_processes=args.edge_processes,
-                     record=args.record, record_bus=args.record_bus).validate()
+                     record=args.record, record_bus=args.record_bus,
+                     time_dilation=getattr(args, "time_dilation", None)).validate()
 
 
 def cmd_run(args: argparse.Namespace) -> int:

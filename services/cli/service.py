@@ -105,7 +105,7 @@ def cmd_cloud(args) -> int:
     stats = {}
     try:
         stats = run_cloud(node, spec.make_cloud(cfg), grid, cfg.agents, cfg.seed, cfg.steps,
-                          hidden_dim=hidden_dim)
+                          hidden_dim=hidden_dim, timing=timing)
     finally:
         _finish(node, session, "cloud", _lite(stats))
     return 0

@@ -53,6 +53,19 @@ def _radio_value(v: Any) -> Any:
     return v
 
 
+def _time_dilation(v: Any) -> Any:
+    """K > 0, "auto" or null (RunConfig's own check, as a pydantic error naming the field)."""
+    from services.mapf.grid import ConfigError
+    from services.runner.config import check_time_dilation
+
+    if isinstance(v, str) and v != "auto":
+        raise ValueError(f"must be a positive number or 'auto', got {v[:32]!r}")
+    try:
+        return check_time_dilation(v)
+    except ConfigError:
+        raise ValueError(f"must be a positive number or 'auto', got {v!r}") from None
+
+
 RadioKey = Annotated[str, StringConstraints(min_length=1, max_length=64, pattern=r"^[a-z_][a-z0-9_]*$")]
 RadioValue = Annotated[Any, AfterValidator(_radio_value)]
 FieldKey = Annotated[str, StringConstraints(min_length=1, max_length=64, pattern=r"^[a-z_][a-z0-9_]*$")]
@@ -87,6 +100,10 @@ _CONSTRAINTS: dict[str, tuple[Any, dict]] = {
     "tpkt": (float, dict(gt=0.0, le=60.0, allow_inf_nan=False)),
     "lockstep": (bool, {}),
     "edge_processes": (int, dict(ge=1, le=1024)),
+    "time_dilation": (Annotated[Any, AfterValidator(_time_dilation)],
+                      dict(description="service mode: the emulated clock runs K x slower than wall time (a "
+                                       "positive number), \"auto\" (K from the scale model and the host) or "
+                                       "null (no dilation); docs/scale.md")),
 }
 
 
@@ -147,6 +164,8 @@ class ExperimentOut(BaseModel):
     error: Optional[str] = None
     pid: Optional[int] = None
     config: dict[str, Any]
+    warnings: list[str] = Field(default=[], description="on submit: what the scale model predicts for this host "
+                                                        "(e.g. overload of a service run)")
 
 
 class ExperimentList(BaseModel):

@@ -145,6 +145,11 @@ class Recorder:
                         and time.monotonic() - self._oldest >= self._chunk_seconds):
                     self._close_chunk()
 
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        """One more MCAP metadata record (before :meth:`close`)."""
+        with self._lock:
+            self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
+
     def close(self) -> None:
         """Close the last chunk and write the summary (statistics, indexes) and the footer."""
         self._stop.set()

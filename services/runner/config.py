@@ -44,6 +44,10 @@ class RunConfig:
     tpkt: float = 0.1
     lockstep: bool = False
     edge_processes: int = 1
+    # Service mode: the emulated clock runs K x slower than wall time, deadlines decided on CPU-time
+    # accounting (docs/scale.md "Time dilation"); "auto": K from the scale model and this host;
+    # None: no emulated clock (deadlines on wall time).
+    time_dilation: float | str | None = None
     # Output.
     record: str | None = None
     # Service mode: also record every raw bus message as /bus/<key> (off: /world/*, /mac/*, /faults only;
@@ -103,6 +107,7 @@ class RunConfig:
             raise ConfigError(f"seed: must be a non-negative integer, got {self.seed}")
         if self.tpkt <= 0 or self.tpkt != self.tpkt:
             raise ConfigError(f"tpkt: must be a positive number of seconds, got {self.tpkt}")
+        self.time_dilation = check_time_dilation(self.time_dilation)
         if self.tau_ms <= 0:
             raise ConfigError(f"tau_ms: must be positive, got {self.tau_ms}")
         if self.edge_processes < 1:
@@ -110,6 +115,15 @@ class RunConfig:
         if self.edge_processes > self.agents:
             raise ConfigError(f"edge_processes: {self.edge_processes} processes for {self.agents} agents")
         return self
+
+    @property
+    def dilation(self) -> float | None:
+        """K as a number (None: no dilation); "auto" must have been resolved by the launcher."""
+        if self.time_dilation is None:
+            return None
+        if self.time_dilation == "auto":
+            raise ConfigError("time_dilation: 'auto' is resolved by the service launcher")
+        return float(self.time_dilation)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -121,3 +135,22 @@ class RunConfig:
         if unknown:
             raise ConfigError(f"{unknown[0]}: unknown config field")
         return cls(**d)
+
+
+def check_time_dilation(value: Any) -> float | str | None:
+    """``time_dilation`` as given (a flag's text, a JSON number or "auto"): a positive finite
+    number, "auto" or None; anything else is a one-line error naming the field."""
+    if value is None:
+        return None
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        return "auto"
+    bad = ConfigError(f"time_dilation: must be a positive number or 'auto', got {value!r}")
+    if isinstance(value, bool):
+        raise bad
+    try:
+        k = float(value)
+    except (TypeError, ValueError):
+        raise bad from None
+    if not (k > 0) or k == float("inf"):
+        raise bad
+    return k

@@ -243,7 +243,9 @@ class BusRecorder:
         elif msg.get("source") == "fault":
             self.rec.write_json("/faults", {k: v for k, v in msg.items() if k not in ("v", "k")}, ns)
 
-    def close(self) -> None:
+    def close(self, metadata: dict[str, str] | None = None) -> None:
+        """``metadata``: more MCAP metadata records written at the end (e.g. ``timing``: whether
+        the run's timing was faithful, known only once it has ended)."""
         self._stop = True  # the writer drains what is queued, then returns
         self._thread.join(timeout=30)
         for sub in self._subs:
@@ -252,6 +254,8 @@ class BusRecorder:
             except Exception:
                 pass
         self.world.finish()
+        for name, value in (metadata or {}).items():
+            self.rec.add_metadata(name, {name: value})
         self.rec.close()
 
 

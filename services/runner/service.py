@@ -56,7 +56,7 @@ def timing_for(cfg: RunConfig) -> StepTiming:
     from services.radio.config import RadioConfig
 
     air = RadioConfig(**{k: v for k, v in cfg.radio.items() if k in RadioConfig.__dataclass_fields__}).t_slot_s
-    return StepTiming(tpkt=cfg.tpkt, lockstep=cfg.lockstep, air_s=air)
+    return StepTiming(tpkt=cfg.tpkt, lockstep=cfg.lockstep, air_s=air, dilation=cfg.dilation)
 
 
 def edge_argv(cfg, config_path: str, endpoint: str, run_id: str, edge_index: int, agents: str,
@@ -71,6 +71,8 @@ def edge_argv(cfg, config_path: str, endpoint: str, run_id: str, edge_index: int
             "--tpkt", str(timing.tpkt), "--air-s", str(timing.air_s)]
     if timing.lockstep:
         argv.append("--lockstep")
+    if timing.dilation is not None:
+        argv += ["--time-dilation", repr(timing.dilation)]
     if bus_config:
         argv += ["--bus-config", bus_config]
     return argv
@@ -88,7 +90,12 @@ class Launch:
         ``child_endpoint(name)`` for one per process (a router mesh: each host's own router);
         ``wrap(name)``: a command prefix per process (e.g. ``["ip", "netns", "exec", "ns1"]``);
         ``bus_config``: a zenoh JSON5 file (TLS, access control) every child and the launcher use."""
-        self.cfg = cfg.validate()
+        from services.runner.scale_model import resolve_time_dilation
+
+        # time_dilation "auto": K picked here, from the scale model and this host, before any child
+        # starts (they read the resolved K from config.json); ``dilation``: how it was decided
+        self.cfg, self.dilation = resolve_time_dilation(cfg.validate())
+        cfg = self.cfg
         self.run_id = run_id or uuid.uuid4().hex[:12]
         self.keys = Keys(self.run_id)
         self.run_dir = Path(run_dir or Path("runs") / self.run_id)
@@ -220,8 +227,15 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
     ``latency``, ``deadline_misses`` and ``packets.lost_deadline``. ``faults(launch, t)`` is
     called after each step (tests inject process kills there)."""
     from services.runner.recording import BusRecorder
+    from services.runner.scale_model import host_cores, overload_warnings, runnable_now
 
+    warnings = overload_warnings(cfg)  # before anything starts: what the scale model predicts here
+    for w in warnings:
+        print(f"cdc: warning: {w}", file=sys.stderr)
     launch = Launch(cfg, run_dir, **launch_kwargs)
+    cfg = launch.cfg  # (time_dilation resolved)
+    runnable: list[int | None] = []  # runnable processes on the host, once per step (timing report)
+    report = None
     t_start = time.perf_counter()
     launch.start()
     rec_path = cfg.record or str(launch.run_dir / "recording.mcap")
@@ -246,6 +260,7 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
             t = _drain(launch, finals, on_step, bar, recorder, timeout=0.1)
             if t is not None and t > last_t:
                 last_t = t
+                runnable.append(runnable_now())
                 if faults is not None:
                     faults(launch, t)
             if launch.procs["world"].poll() is not None and "world" not in finals:
@@ -262,16 +277,22 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
             _drain(launch, finals, on_step, bar, recorder, timeout=0.1)
         finals["_missing"] = sorted(want - set(finals))
         _emit_steps(finals, on_step, force=True)  # steps still waiting for the channel's counts
+        from services.runner.timing_report import timing_report
+
+        world = finals["world"]["summary"]["world"]
+        report = timing_report(finals, world, int(finals["world"]["summary"].get("steps", 0)),
+                               timing_for(cfg).to_dict(), host_cores(), runnable, launch.dilation, warnings)
     finally:
         if bar:
             bar.close()
         launch.stop()
-        recorder.close()
+        recorder.close(metadata={"timing": json.dumps(report)} if report is not None else None)
     if "world" not in finals:
         raise ServiceError(f"service: the world sent no final report (last step {last_t}); "
                            f"see {launch.run_dir}/world.log")
     summary = finals["world"]["summary"]
     summary = _merge(summary, finals, cfg, launch)
+    summary["timing"] = report
     summary["wall_s"] = round(time.perf_counter() - t_start, 3)
     summary["recording"] = rec_path
     summary["run_dir"] = str(launch.run_dir)

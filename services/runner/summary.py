@@ -80,6 +80,15 @@ def format_summary(s: dict) -> str:
                          f"max {v['max']:.2f} ms")
     if "deadline_misses" in s:
         lines.append(f"  deadline misses   {s['deadline_misses']} steps")
+    tm = s.get("timing")
+    if isinstance(tm, dict) and "faithful" in tm:  # never a result computed under overload shown as if not
+        from services.runner.timing_report import badge
+
+        lines.append(f"  timing            {badge(tm)}")
+        r = tm.get("runnable") or {}
+        roles = "  ".join(f"{k} {v['cpu_ms']:g}/{v['wall_ms']:g}" for k, v in (tm.get("roles") or {}).items())
+        lines.append(f"  contention        runnable {r.get('mean')} on {tm.get('cores')} cores  "
+                     f"cpu/wall ms per step: {roles}")
     lines.append(f"  wall              {s['wall_s']:.3f} s")
     return "\n".join(lines)
 

@@ -20,7 +20,7 @@ from services.bus import schemas
 from services.bus.inbox import CURRENT, LATE, POLL_S, StepInbox
 from services.bus.node import Node
 from services.bus.schemas import Kind
-from services.bus.timing import StepTiming, sleep_until
+from services.bus.timing import EmuClock, StepTiming, sleep_until
 from services.runner.batch import StepRecord, build_world
 from services.runner.config import RunConfig
 from services.runner.summary import Metrics
@@ -57,7 +57,7 @@ class WorldLoop:
         self.node, self.keys, self.cfg, self.timing = node, node.keys, cfg, timing
         self.grid, self.env = build_world(cfg, lean_cache=True)
         self.parts = edge_partition(cfg.agents, cfg.edge_processes)
-        self.intents = _Intents(cfg.agents)
+        self.intents = _Intents(cfg.agents, timing)
         node.subscribe_callback(self.keys.intent_all, self.intents.on_message)
         node.subscribe(self.keys.control)
         node.watch_alive()
@@ -74,6 +74,7 @@ class WorldLoop:
         self.overhead_s: list[float] = []
         self.faults: list[dict] = []
         self.quit_requested = False
+        self.work = EmuClock()  # the world's own work per step (encode, apply): its CPU and wall time
 
     def wait_start(self, start_timeout: float) -> int | None:
         """The launcher's start (sent once every process is alive): its ``start_ns``; None on quit."""
@@ -116,16 +117,18 @@ class WorldLoop:
         hands over bytes)."""
         if self.timing.lockstep:
             t0 = time.time_ns()
-            return (t0, *_encode_step(self.env, t, t0, self.parts))
-        t0 = self.start_ns + int(t * self.timing.tpkt * 1e9)
+            with self.work.work():
+                return (t0, *_encode_step(self.env, t, t0, self.parts))
+        t0 = self.start_ns + int(t * self.timing.tpkt * self.timing.k * 1e9)  # (k = 1 without dilation)
         lag = time.time_ns() - t0
-        if lag > 0.25 * self.timing.tpkt * 1e9:
+        if lag > 0.25 * self.timing.tpkt * self.timing.k * 1e9:
             # The previous step overran (or the start came late): run this step on a fresh
             # clock rather than with deadlines already in the past. Counted, never hidden.
             self.clock_slips.append({"t": t, "lag_ms": round(lag / 1e6, 2)})
             self.start_ns += lag
             t0 += lag
-        batch, msgs = _encode_step(self.env, t, t0, self.parts)
+        with self.work.work():
+            batch, msgs = _encode_step(self.env, t, t0, self.parts)
         sleep_until(t0)
         return t0, batch, msgs
 
@@ -167,6 +170,10 @@ class WorldLoop:
         intents.inbox.wait_until(deadline, lambda: intents.settled(self._live_edges()), intents.heard.wait)
 
     def _apply(self, t: int, t0: int, complete: bool, published_ns: int) -> None:
+        with self.work.work():
+            self._apply_step(t, t0, complete, published_ns)
+
+    def _apply_step(self, t: int, t0: int, complete: bool, published_ns: int) -> None:
         env, parts = self.env, self.parts
         got, actions, connected, intent_ns, compute, dl_missed, ul_missed, late = self.intents.close()
         # The step's inputs are complete when the last intent arrived (not when this thread got
@@ -177,6 +184,9 @@ class WorldLoop:
         self.missing_intents += missing
         info = env.step(actions)
         busy = (done_ns - t0) / 1e9
+        if self.timing.emulated:  # the step on the emulated clock: the last intent's emulated arrival
+            arrivals = self.intents.arrival_s
+            busy = max(arrivals) if complete and arrivals else self.timing.deadline_s("intent")
         self.step_s.append(busy)
         self.overhead_s.append(max(0.0, busy - compute - (2 * self.timing.air_s if connected.any() else 0.0)))
         if missing or dl_missed or ul_missed or late or (self.clock_slips and self.clock_slips[-1]["t"] == t):
@@ -201,7 +211,8 @@ class WorldLoop:
                             "overhead_s": self.overhead_s, "miss_steps": self.miss_steps, "faults": self.faults,
                             "bad_messages": node.bad_messages, "handler_errors": node.handler_errors,
                             "last_error": node.last_error, "stopped": self.quit_requested,
-                            "clock_slips": self.clock_slips}
+                            "clock_slips": self.clock_slips, "dilation_misses": intents.dilation_misses,
+                            "work_cpu_s": self.work.cpu_s, "work_wall_s": self.work.wall_s}
         summary["series"] = self.metrics.series
         node.publish(self.keys.metrics, Kind.METRICS, t=env.t, source="world", final=True, summary=summary)
         return summary
@@ -234,8 +245,12 @@ class _Intents:
     expected edge has answered, so the world's main thread wakes once per step, not once per
     edge. Intents for a later step wait in the step inbox; those for a closed step count as late."""
 
-    def __init__(self, num_agents: int):
+    def __init__(self, num_agents: int, timing: StepTiming | None = None):
         self.n = num_agents
+        self.timing = timing if timing is not None else StepTiming()
+        # intents that came after the wall-clock window closed but were on time on the emulated
+        # clock: the dilation K was too small for this host (the run's timing is not faithful)
+        self.dilation_misses = 0
         self.lock = threading.Lock()
         self.complete = threading.Event()
         self.heard = threading.Event()  # a late intent of the last closed step came
@@ -255,6 +270,7 @@ class _Intents:
         self.late_from: set[int] = set()  # edges whose intent for this step came after it closed
         self.expected: set[int] = set()
         self.intent_ns: list[int] = []
+        self.arrival_s: list[float] = []  # emulated arrivals of the on-time intents (dilation only)
         self.compute = 0.0
         self.dl_missed = self.ul_missed = 0
 
@@ -266,28 +282,41 @@ class _Intents:
             for msg, recv_ns in self.inbox.take_all(Kind.INTENT, t):
                 self._take(msg, recv_ns)
             self.expected = expected
-            if expected <= self.got:
+            if expected <= self.got | self.late_from:
                 self.complete.set()
 
     def expect(self, expected: set[int]) -> None:
         with self.lock:
             self.expected = expected
-            if expected <= self.got:
+            if expected <= self.got | self.late_from:
                 self.complete.set()
+
+    def _emulated_arrival(self, msg: dict, recv_ns: int) -> float:
+        return self.timing.arrival_s(float(msg.get("emu_s", 0.0)), int(msg.get("sent_ns", recv_ns)), recv_ns)
 
     def on_message(self, kind: str, msg: dict, recv_ns: int) -> None:
         if kind != Kind.INTENT:
             return
         with self.lock:
             t = int(msg["t"])
+            if self.timing.emulated and self.inbox.classify(t) == CURRENT \
+                    and not self.timing.on_time(self._emulated_arrival(msg, recv_ns), "intent"):
+                # in the wall window, but late on the emulated clock: a late intent like any other
+                self.inbox.count_late(kind)
+                self.late_from.add(int(msg["edge"]))
+                if self.expected <= self.got | self.late_from:
+                    self.complete.set()
+                return
             where = self.inbox.put(kind, t, (msg, recv_ns))  # (a later step's: held; a closed one's: late)
             if where == CURRENT:
                 self._take(msg, recv_ns)
-                if self.expected <= self.got:
+                if self.expected <= self.got | self.late_from:
                     self.complete.set()
             elif where == LATE and t == self.inbox.step:
                 self.late_from.add(int(msg["edge"]))
                 self.heard.set()
+                if self.timing.emulated and self.timing.on_time(self._emulated_arrival(msg, recv_ns), "intent"):
+                    self.dilation_misses += 1
 
     def settled(self, live: set[int]) -> bool:
         """Whether every live edge's intent for the last step begun came (on time or late)."""
@@ -299,6 +328,8 @@ class _Intents:
         self.got.add(int(msg["edge"]))
         self.on_time_total += 1
         self.intent_ns.append(recv_ns)
+        if self.timing.emulated:
+            self.arrival_s.append(self._emulated_arrival(msg, recv_ns))
         self.compute = max(self.compute, float(msg.get("compute_s", 0.0)))
         self.dl_missed += int(msg.get("dl_late", 0))
         self.ul_missed += int(msg.get("ul_late", 0))

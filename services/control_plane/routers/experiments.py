@@ -64,7 +64,22 @@ def submit(body: ExperimentConfig, request: Request):  # type: ignore[valid-type
     cfg = c.validator.experiment(body.model_dump())
     eid = c.store.create_experiment(cfg)
     c.launcher.wake()
-    return _json(exp_json(c.store.get_experiment_raw(eid)), 201, {"Location": f"/experiments/{eid}"})
+    text = exp_json(c.store.get_experiment_raw(eid))
+    warnings = _overload_warnings(cfg)
+    if warnings:  # (also in the result: summary.timing.warnings)
+        text = text[:-1] + ',"warnings":' + dumps(warnings) + "}"
+    return _json(text, 201, {"Location": f"/experiments/{eid}"})
+
+
+def _overload_warnings(cfg: dict) -> list[str]:
+    """What the scale model predicts for a service run of ``cfg`` on this host (docs/scale.md)."""
+    from services.runner.config import RunConfig
+    from services.runner.scale_model import overload_warnings
+
+    try:
+        return overload_warnings(RunConfig.from_dict(cfg))
+    except Exception:  # a prediction never fails a valid submission
+        return []
 
 
 @router.get("", response_model=ExperimentList, responses=R422, operation_id="list_experiments", summary="List experiments (newest first)")

@@ -1,0 +1,136 @@
+"""The scale model of docs/scale.md as code: per-role CPU per step, the step's critical path on
+this host, the pre-start overload warning and the ``auto`` time dilation.
+
+Per role, CPU per step is linear in the agents N and the edge processes P,
+``cpu_ms = a + b*N + c*P`` (fitted on 64x8, 512x8 and 64x16, controller ``pibt`` at r_ch 0.5,
+``local-astar`` on board; docs/scale.md "The model"). On C usable cores the edges' local act,
+the router and the world share the cores; the channel and the cloud are serial after them:
+
+    fan-out = (P * edge + router + world) / C_eff        (must fit the UL window, ul x T_pkt)
+    step    = fan-out + channel + cloud                  (must fit the intent deadline)
+
+``C_eff`` is what the run gets of the host's cores beside ``background`` other runnable
+processes (fair share: ``C * C / (C + background)``, at most C).
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+
+# role -> (a ms, b ms per agent, c ms per edge process): docs/scale.md's fitted table
+COEFFS = {
+    "router": (1.46, 0.0029, 0.112),
+    "world": (3.16, 0.0043, 0.103),
+    "channel": (4.09, 0.0042, 0.065),
+    "cloud": (1.44, 0.0229, 0.019),
+    "launcher": (1.46, 0.0063, 0.033),
+    "edge": (1.96, 0.0037, -0.015),
+}
+
+# The share of each window the model's prediction may use: the fit's scatter (up to 15 %) and the
+# wake-ups and queueing a CPU-time model does not see get the other half.
+MARGIN = 0.5
+# K is picked in steps of this much (a K of 2.37 buys nothing over 2.5 but reads worse).
+K_STEP = 0.5
+
+
+def role_cpu_ms(agents: int, edge_processes: int) -> dict[str, float]:
+    return {role: max(0.0, a + b * agents + c * edge_processes) for role, (a, b, c) in COEFFS.items()}
+
+
+def host_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def runnable_now() -> int | None:
+    """Runnable processes on the host right now (/proc/loadavg's 4th field, minus the reader)."""
+    try:
+        with open("/proc/loadavg") as f:
+            return max(0, int(f.read().split()[3].split("/")[0]) - 1)
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def background_load(samples: int = 5, interval_s: float = 0.02) -> float:
+    """Other runnable processes on the host before the run starts: the median of a few samples
+    of /proc/loadavg's running count (the load average itself lags by a minute)."""
+    vals = []
+    for i in range(samples):
+        v = runnable_now()
+        if v is not None:
+            vals.append(v)
+        if i + 1 < samples:
+            time.sleep(interval_s)
+    if not vals:
+        return 0.0
+    vals.sort()
+    return float(vals[len(vals) // 2])
+
+
+def effective_cores(cores: int, background: float) -> float:
+    return min(float(cores), cores * cores / (cores + max(0.0, background)))
+
+
+def predict(agents: int, edge_processes: int, tpkt: float, cores: int, background: float = 0.0,
+            k: float = 1.0, ul: float = 0.30, intent: float = 0.95) -> dict:
+    """The model's step on this host, against the windows at dilation K (wall ms)."""
+    cpu = role_cpu_ms(agents, edge_processes)
+    c_eff = effective_cores(cores, background)
+    fanout = (edge_processes * cpu["edge"] + cpu["router"] + cpu["world"]) / c_eff
+    step = fanout + cpu["channel"] + cpu["cloud"]
+    ul_ms, intent_ms = ul * tpkt * k * 1e3, intent * tpkt * k * 1e3
+    return {"cores": cores, "background": round(background, 2), "effective_cores": round(c_eff, 3),
+            "fanout_ms": round(fanout, 2), "step_ms": round(step, 2), "ul_window_ms": round(ul_ms, 2),
+            "intent_window_ms": round(intent_ms, 2), "k": k,
+            "overload": fanout > MARGIN * ul_ms or step > MARGIN * intent_ms}
+
+
+def auto_dilation(agents: int, edge_processes: int, tpkt: float, cores: int, background: float,
+                  ul: float = 0.30, intent: float = 0.95) -> float:
+    """The smallest K (a multiple of :data:`K_STEP`, at least 1) at which the model's fan-out
+    fits :data:`MARGIN` of the UL window and its step :data:`MARGIN` of the intent window."""
+    p = predict(agents, edge_processes, tpkt, cores, background, 1.0, ul, intent)
+    need = max(1.0, p["fanout_ms"] / (MARGIN * p["ul_window_ms"]), p["step_ms"] / (MARGIN * p["intent_window_ms"]))
+    return math.ceil(need / K_STEP - 1e-9) * K_STEP
+
+
+def overload_warnings(cfg, cores: int | None = None, background: float | None = None) -> list[str]:
+    """One line per predicted overload of a service run with ``cfg`` on this host (empty: none
+    predicted, or batch mode / lockstep, where no deadline binds)."""
+    if cfg.mode != "service" or cfg.lockstep:
+        return []
+    cores = host_cores() if cores is None else cores
+    background = background_load() if background is None else background
+    if cfg.time_dilation == "auto":
+        return []  # K is picked to fit
+    k = float(cfg.time_dilation) if cfg.time_dilation is not None else 1.0
+    p = predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k)
+    if not p["overload"]:
+        return []
+    k_auto = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background)
+    return [f"overload predicted: the scale model puts the fan-out at {p['fanout_ms']} ms and the step at "
+            f"{p['step_ms']} ms of wall time on {cores} cores beside {p['background']:g} runnable processes, against a "
+            f"UL window of {p['ul_window_ms']} ms and an intent window of {p['intent_window_ms']} ms at K={k:g}; "
+            f"deadline results will measure this host's contention (try --time-dilation auto: K={k_auto:g})"]
+
+
+def resolve_time_dilation(cfg):
+    """``cfg`` with ``time_dilation`` a number (``"auto"``: :func:`auto_dilation` on this host's
+    cores and its background load, measured now) and how K was decided (None: no dilation)."""
+    import dataclasses
+
+    if cfg.time_dilation is None or cfg.mode != "service":
+        return cfg, None
+    if cfg.time_dilation != "auto":
+        return cfg, {"requested": float(cfg.time_dilation), "k": float(cfg.time_dilation)}
+    cores, background = host_cores(), background_load()
+    k = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background)
+    return dataclasses.replace(cfg, time_dilation=k), {
+        "requested": "auto", "k": k, "rule": f"smallest multiple of {K_STEP} (>= 1) putting the model's fan-out "
+                                             f"within {MARGIN:g} of the UL window and its step within {MARGIN:g} "
+                                             f"of the intent window",
+        "model": predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k)}

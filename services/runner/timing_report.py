@@ -1,0 +1,105 @@
+"""Whether a service run's timing was faithful, with the numbers (``summary["timing"]``, the REST
+result, the dashboard's badge and the recording's ``timing`` metadata).
+
+A service run measures real compute and bus latency. On a host where its processes share cores,
+part of what it measures is its own contention, which a real fleet (a CPU per robot) does not
+have. Each run therefore measures that contention and states it:
+
+- **per role, CPU against wall time of its step's work** (``cpu_ms`` / ``wall_ms`` per step;
+  ``stretch`` = wall / CPU: above :data:`STRETCH_MAX` the work waited for a core);
+- **runnable processes against cores**, sampled once per step from /proc/loadavg during the run;
+- **clock slips** (the world restarted its step clock after an overrun);
+- with time dilation, **dilation misses**: messages that came after their wall-clock window but
+  were on time on the emulated clock (K was too small for this host).
+
+Without dilation the deadlines are decided on wall time, so any of the first three makes the run
+unfaithful. With dilation the compute is charged as CPU time and the contention no longer decides
+a deadline; only clock slips and dilation misses do. In lockstep no deadline binds: faithful.
+"""
+from __future__ import annotations
+
+import os
+
+STRETCH_MAX = 1.5
+# below this much CPU per step a role's stretch is timer noise, not contention
+MIN_CPU_MS = 0.05
+
+
+def _role(cpu_s: float, wall_s: float, steps: int) -> dict:
+    steps = max(1, int(steps))
+    cpu, wall = 1e3 * cpu_s / steps, 1e3 * wall_s / steps
+    return {"cpu_ms": round(cpu, 3), "wall_ms": round(wall, 3), "stretch": round(wall / cpu, 3) if cpu > 0 else None}
+
+
+def roles(finals: dict, world: dict, steps: int) -> dict:
+    """Per role, CPU and wall ms per step of its step's work (edges: the mean edge process)."""
+    out = {}
+    if "work_cpu_s" in world:
+        out["world"] = _role(world["work_cpu_s"], world["work_wall_s"], steps)
+    for name in ("channel", "cloud"):
+        st = finals.get(name, {}).get("stats", {})
+        if "work_cpu_s" in st and st.get("steps"):
+            out[name] = _role(st["work_cpu_s"], st["work_wall_s"], st["steps"])
+    edges = [f.get("stats", {}) for k, f in finals.items() if k.startswith("edge/") and isinstance(f, dict)]
+    edges = [st for st in edges if st.get("steps") and "handler_wall_s" in st]
+    if edges:
+        n = len(edges)
+        out["edge"] = _role(sum(st["handler_cpu_s"] / st["steps"] for st in edges) / n,
+                            sum(st["handler_wall_s"] / st["steps"] for st in edges) / n, 1)
+    return out
+
+
+def runnable_stats(samples: list[int | None]) -> dict:
+    vals = sorted(v for v in samples if v is not None)
+    if not vals:
+        return {"mean": None, "p50": None, "max": None, "samples": 0}
+    return {"mean": round(sum(vals) / len(vals), 2), "p50": vals[len(vals) // 2], "max": vals[-1],
+            "samples": len(vals)}
+
+
+def timing_report(finals: dict, world: dict, steps: int, timing: dict, cores: int, runnable: list,
+                  dilation: dict | None = None, warnings: list[str] | None = None) -> dict:
+    """``timing``: the run's StepTiming as a dict (its fields stay at the top level)."""
+    per_role = roles(finals, world, steps)
+    run = runnable_stats(runnable)
+    slips = len(world.get("clock_slips", []))
+    misses = int(world.get("dilation_misses", 0)) + sum(
+        int(f.get("stats", {}).get("dilation_misses", 0)) for k, f in finals.items()
+        if k != "world" and not k.startswith("_") and isinstance(f, dict))
+    reasons: list[str] = []
+    if timing.get("lockstep"):
+        pass  # no deadlines: contention changes no result
+    elif timing.get("dilation") is not None:
+        if misses:
+            reasons.append(f"{misses} messages came after their wall-clock window though on time on the emulated "
+                           f"clock: K={timing['dilation']:g} is too small for this host")
+        if slips:
+            reasons.append(f"{slips} clock slips (the world's step overran K x T_pkt of wall time)")
+    else:
+        if slips:
+            reasons.append(f"{slips} clock slips (a step overran its T_pkt)")
+        if run["mean"] is not None and run["mean"] > cores:
+            reasons.append(f"{run['mean']:g} runnable processes on average on {cores} cores: processes waited for "
+                           f"a core, and the deadlines measured that wait")
+        for name, r in per_role.items():
+            if r["stretch"] is not None and r["cpu_ms"] >= MIN_CPU_MS and r["stretch"] > STRETCH_MAX:
+                reasons.append(f"{name}: its step's work took {r['wall_ms']:g} ms of wall time for {r['cpu_ms']:g} ms "
+                               f"of CPU ({r['stretch']:g}x: it waited for a core)")
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        load = None
+    return {**timing, "faithful": not reasons, "reasons": reasons, "roles": per_role, "cores": cores,
+            "runnable": run, "runnable_per_core": round(run["mean"] / cores, 3) if run["mean"] is not None else None,
+            "clock_slips": slips, "dilation_misses": misses, "load_avg": load,
+            "time_dilation": dilation, "warnings": list(warnings or [])}
+
+
+def badge(timing: dict | None) -> str | None:
+    """One line for a summary table: whether the run's timing was faithful, and why not."""
+    if not timing or "faithful" not in timing:
+        return None
+    k = timing.get("dilation")
+    head = f"faithful (K={k:g})" if timing["faithful"] and k is not None else "faithful" if timing["faithful"] \
+        else "NOT FAITHFUL (overloaded): " + "; ".join(timing["reasons"])
+    return head

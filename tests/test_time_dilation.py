@@ -1,0 +1,240 @@
+"""Time dilation with CPU-time accounting, and the overload report (docs/scale.md "Time dilation").
+
+The service runs are small (12 agents, 2 edge processes, tens of steps) and bounded; CPU-bound
+background processes are started and stopped by the test, by PID.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from services.bus.timing import EmuClock, StepTiming
+from services.mapf.grid import ConfigError
+from services.runner import scale_model
+from services.runner.batch import run_batch
+from services.runner.config import RunConfig, check_time_dilation
+from services.runner.controllers import CONTROLLERS, PLUGIN_GROUP
+from services.runner.service import run_service
+from services.runner.timing_report import timing_report
+
+from .conftest import run_cdc
+
+pytestmark = pytest.mark.timeout(600)
+
+CFG = dict(map="gen:random:16x16:0.1:seed=2", agents=12, seed=1, channel="ideal", rch=1.0, tau_ms=1000.0,
+           edge_processes=2, mode="service")
+
+
+# ------------------------------------------------------------------ the clock
+def test_dilation_stretches_wall_deadlines_and_charges_transport_over_k():
+    tm = StepTiming(tpkt=0.1, dilation=4.0)
+    assert tm.emulated and tm.k == 4.0 and tm.period_ns == 400_000_000
+    assert tm.deadline_ns(0, "ul") == 120_000_000  # 0.3 x T_pkt x K of wall time
+    assert tm.deadline_s("ul") == pytest.approx(0.03)  # the deadline itself is emulated: 30 ms
+    # a message sent at emulated 10 ms and 40 ms of wall in transit arrives at 10 + 40/4 = 20 ms
+    assert tm.arrival_s(0.010, 1_000_000_000, 1_040_000_000) == pytest.approx(0.020)
+    assert tm.on_time(0.030, "ul") and not tm.on_time(0.0301, "ul")
+    plain = StepTiming(tpkt=0.1)
+    assert not plain.emulated and plain.k == 1.0 and plain.deadline_ns(0, "ul") == 30_000_000
+    assert plain.to_dict()["dilation"] is None
+    assert not StepTiming(tpkt=0.1, dilation=2.0, lockstep=True).emulated
+
+
+def test_emu_clock_charges_cpu_time_and_carries_an_overrun_into_the_next_step():
+    c = EmuClock()
+    c.begin(0, 0.005, 0.1)
+    c.charge(0.002)
+    assert c.arrive(0.004) == pytest.approx(0.007)  # arriving earlier than the clock does not move it back
+    assert c.arrive(0.020) == pytest.approx(0.020)
+    c.charge(0.130)  # the step's work ran over T_pkt: the next step starts when it finished
+    c.begin(1, 0.001, 0.1)
+    assert c.now == pytest.approx(0.050)
+    with c.work():  # CPU time, not wall time: a sleep costs (almost) nothing
+        time.sleep(0.02)
+    assert c.now - 0.050 < 0.005 and c.wall_s >= 0.02
+
+
+def test_time_dilation_values():
+    assert check_time_dilation(None) is None and check_time_dilation("auto") == "auto"
+    assert check_time_dilation("2.5") == 2.5 and check_time_dilation(3) == 3.0
+    for bad in (0, -1, "0", "-2", "fast", float("nan"), float("inf"), True, [2]):
+        with pytest.raises(ConfigError, match=r"^time_dilation: must be a positive number or 'auto'"):
+            check_time_dilation(bad)
+
+
+def test_auto_k_grows_with_the_load_and_fits_the_model_windows():
+    k_idle = scale_model.auto_dilation(256, 64, 0.1, cores=2, background=0)
+    k_busy = scale_model.auto_dilation(256, 64, 0.1, cores=2, background=3)
+    assert k_busy > k_idle > 1
+    for bg, k in ((0, k_idle), (3, k_busy)):
+        assert not scale_model.predict(256, 64, 0.1, 2, bg, k)["overload"]
+        assert scale_model.predict(256, 64, 0.1, 2, bg, k - scale_model.K_STEP)["overload"]  # the smallest
+    assert scale_model.auto_dilation(12, 2, 0.1, cores=2, background=0) == 1.0
+    big = RunConfig(map="gen:random:64x64:0.2:seed=1", agents=256, edge_processes=64, mode="service")
+    assert scale_model.overload_warnings(big, cores=2, background=0)[0].startswith("overload predicted")
+    assert scale_model.overload_warnings(RunConfig(**{**CFG, "agents": 12}), cores=2, background=0) == []
+
+
+def test_overload_flag_rules():
+    finals = {"channel": {"stats": {"steps": 10, "work_cpu_s": 0.01, "work_wall_s": 0.05}}, "_link": {}}
+    world = {"clock_slips": [], "work_cpu_s": 0.01, "work_wall_s": 0.011}
+    wall = StepTiming().to_dict()
+    r = timing_report(finals, world, 10, wall, cores=2, runnable=[1, 2, 1])
+    assert not r["faithful"] and "channel" in r["reasons"][0] and r["roles"]["channel"]["stretch"] == 5.0
+    finals["channel"]["stats"]["work_wall_s"] = 0.011
+    assert timing_report(finals, world, 10, wall, cores=2, runnable=[1, 2, 1])["faithful"]
+    r = timing_report(finals, world, 10, wall, cores=2, runnable=[5, 6, 7])
+    assert not r["faithful"] and "runnable" in r["reasons"][0] and r["runnable"]["mean"] == 6.0
+    dil = StepTiming(dilation=3.0).to_dict()  # with dilation, contention decides no deadline
+    assert timing_report(finals, world, 10, dil, cores=2, runnable=[5, 6, 7])["faithful"]
+    world["dilation_misses"] = 2
+    r = timing_report(finals, world, 10, dil, cores=2, runnable=[1])
+    assert not r["faithful"] and "K=3 is too small" in r["reasons"][0]
+
+
+# ------------------------------------------------------------------ bad input
+@pytest.mark.parametrize("value", ["0", "-1", "fast"])
+def test_bad_time_dilation_is_a_one_line_cli_error(value):
+    r = run_cdc("run", "--mode", "service", "--agents", "4", "--steps", "2", "--time-dilation", value, timeout=60)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("cdc: error: time_dilation: must be a positive number"), r.stderr
+
+
+def test_rest_time_dilation_422_and_overload_warning(tmp_path):
+    import httpx
+
+    from services.control_plane.serverproc import ServerProcess
+
+    srv = ServerProcess(tmp_path / "runs", max_parallel=0).start()  # queued, never run
+    try:
+        with httpx.Client(base_url=srv.url, timeout=30) as c:
+            ok = {"map": "gen:random:16x16:0.1:seed=2", "agents": 4, "steps": 5, "mode": "service"}
+            for bad in (0, -2, "fast", True, "0"):
+                r = c.post("/experiments", json={**ok, "time_dilation": bad})
+                assert r.status_code == 422, r.text
+                assert r.json()["field"] == "time_dilation" and r.json()["detail"].startswith("time_dilation"), r.text
+            for good in ("auto", 2, 1.5, None):
+                r = c.post("/experiments", json={**ok, "time_dilation": good})
+                assert r.status_code == 201, r.text
+            assert r.json()["warnings"] == [] or r.json()["warnings"][0].startswith("overload predicted")
+            big = {"map": "gen:random:64x64:0.2:seed=1", "agents": 256, "edge_processes": 64, "steps": 5,
+                   "mode": "service"}
+            r = c.post("/experiments", json=big)
+            assert r.status_code == 201 and r.json()["warnings"][0].startswith("overload predicted"), r.text
+            r = c.post("/experiments", json={**big, "time_dilation": "auto"})
+            assert r.status_code == 201 and r.json()["warnings"] == [], r.text
+    finally:
+        srv.stop()
+
+
+# ------------------------------------------------------------------ real runs
+def test_dilation_equals_lockstep_when_no_deadline_binds(tmp_path):
+    cfg = dict(CFG, controller="pibt", steps=30)
+    lock = run_service(RunConfig(**cfg, lockstep=True), run_dir=tmp_path / "lock")
+    dil = run_service(RunConfig(**cfg, time_dilation=4.0), run_dir=tmp_path / "dil")
+    assert dil["deadline_misses"] == 0, (dil["deadline_breakdown"], dil["timing"])
+    assert dil["tnct"] == lock["tnct"] == run_batch(RunConfig(**{**cfg, "mode": "batch"}))["tnct"]
+    assert dil["packets"]["attempted"] == lock["packets"]["attempted"]
+    tm = dil["timing"]
+    assert tm["dilation"] == 4.0 and tm["faithful"], tm
+    assert {"world", "channel", "cloud", "edge"} <= set(tm["roles"])
+    from mcap.reader import make_reader
+
+    with open(dil["recording"], "rb") as f:
+        records = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    meta = json.loads(records["timing"]["timing"])
+    assert meta["faithful"] is True and meta["dilation"] == 4.0
+
+
+BURN_MODULE = '''
+import os
+import time
+
+from cloud_server.pibt_controller import PibtController
+from edge_agent.local_astar import LocalAStar
+from services.runner.controllers import ControllerSpec
+
+
+class BurnPibt(PibtController):
+    """PIBT's plan after burning CDC_TEST_BURN_MS of this thread's CPU time."""
+    name = "burn-pibt"
+
+    def plan(self, view):
+        end = time.thread_time() + float(os.environ["CDC_TEST_BURN_MS"]) / 1e3
+        while time.thread_time() < end:
+            pass
+        return super().plan(view)
+
+
+BURN = ControllerSpec("burn-pibt", LocalAStar, lambda: BurnPibt, "PIBT burning a fixed CPU time per plan")
+'''
+
+
+@pytest.fixture
+def burn_controller(tmp_path, monkeypatch):
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "cdc_burn_plugin.py").write_text(BURN_MODULE)
+    info = site / "cdc_burn_plugin-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: cdc_burn_plugin\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[{PLUGIN_GROUP}]\nburn-pibt = cdc_burn_plugin:BURN\n")
+    monkeypatch.syspath_prepend(str(site))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(site), os.environ.get("PYTHONPATH")) if p))
+    monkeypatch.setattr(CONTROLLERS, "_entry_points", None)
+    monkeypatch.setattr(CONTROLLERS, "_plugins", {})
+    return monkeypatch
+
+
+@pytest.fixture
+def cpu_hogs():
+    """Three CPU-bound background processes for the test's duration (stopped by PID)."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(3)]
+    time.sleep(0.5)
+    yield [p.pid for p in procs]
+    for p in procs:
+        p.kill()
+        p.wait(timeout=10)
+
+
+def _burn_run(tmp_path, name, ms, dilation, steps=20):
+    os.environ["CDC_TEST_BURN_MS"] = str(ms)
+    s = run_service(RunConfig(**CFG, controller="burn-pibt", steps=steps, time_dilation=dilation),
+                    run_dir=tmp_path / name)
+    return s, s["deadline_breakdown"]["cloud_late"]
+
+
+# X above the cloud deadline itself (60 ms of a 100 ms step): whatever the UL's timing, the DL plan
+# is late every step; X = 5 ms fits the cloud window (30 ms) with room for the rest of the path.
+ABOVE_MS, BELOW_MS = 65, 5
+
+
+def test_cpu_burn_misses_exactly_the_deadlines_it_must_beside_three_cpu_hogs(tmp_path, burn_controller, cpu_hogs):
+    above, late = _burn_run(tmp_path, "above", ABOVE_MS, "auto")
+    k = above["timing"]["dilation"]
+    assert k >= 2 and above["timing"]["time_dilation"]["requested"] == "auto", above["timing"]
+    assert late == above["steps"], (above["deadline_breakdown"], above["timing"])
+    below, late = _burn_run(tmp_path, "below", BELOW_MS, "auto")
+    assert late == 0 and below["deadline_misses"] == 0, (below["deadline_breakdown"], below["timing"])
+    assert below["timing"]["faithful"], below["timing"]
+    # the same hogs without dilation: the run is flagged, with the contention figures
+    plain = run_service(RunConfig(**CFG, controller="pibt", steps=20), run_dir=tmp_path / "plain")
+    tm = plain["timing"]
+    assert not tm["faithful"] and tm["runnable"]["mean"] > tm["cores"], tm
+    assert any("runnable" in r for r in tm["reasons"])
+
+
+def test_cpu_burn_at_k1(tmp_path, burn_controller):
+    above, late = _burn_run(tmp_path, "above", ABOVE_MS, 1.0)
+    assert late == above["steps"], (above["deadline_breakdown"], above["timing"])
+    if scale_model.background_load() >= scale_model.host_cores():
+        pytest.skip("host loaded by other jobs: the K = 1 'no miss' half needs an idle host")
+    below, late = _burn_run(tmp_path, "below", BELOW_MS, 1.0)
+    assert late == 0, (below["deadline_breakdown"], below["timing"])
