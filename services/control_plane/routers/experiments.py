@@ -65,9 +65,8 @@ def submit(body: ExperimentConfig, request: Request):  # type: ignore[valid-type
     eid = c.store.create_experiment(cfg)
     c.launcher.wake()
     text = exp_json(c.store.get_experiment_raw(eid))
-    warnings = _overload_warnings(cfg)
-    if warnings:  # (also in the result: summary.timing.warnings)
-        text = text[:-1] + ',"warnings":' + dumps(warnings) + "}"
+    # what the scale model predicts for this host (also in the result: summary.timing.warnings)
+    text = text[:-1] + ',"warnings":' + dumps(_overload_warnings(cfg)) + "}"
     return _json(text, 201, {"Location": f"/experiments/{eid}"})
 
 
