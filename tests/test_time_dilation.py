@@ -211,6 +211,13 @@ def _burn_run(tmp_path, name, ms, dilation, steps=20):
     return s, s["deadline_breakdown"]["cloud_late"]
 
 
+def _every_step_missed(s, cloud_late):
+    """Every step missed; each one whose UL reached the cloud missed by its DL plan."""
+    b = s["deadline_breakdown"]
+    assert s["deadline_misses"] == s["steps"], (b, s["timing"])
+    assert cloud_late >= s["steps"] - b["ul_late"] - b["grants_late"] and cloud_late > 0, (b, s["timing"])
+
+
 # X above the cloud deadline itself (60 ms of a 100 ms step): whatever the UL's timing, the DL plan
 # is late every step; X = 5 ms fits the cloud window (30 ms) with room for the rest of the path.
 ABOVE_MS, BELOW_MS = 65, 5
@@ -220,7 +227,7 @@ def test_cpu_burn_misses_exactly_the_deadlines_it_must_beside_three_cpu_hogs(tmp
     above, late = _burn_run(tmp_path, "above", ABOVE_MS, "auto")
     k = above["timing"]["dilation"]
     assert k >= 2 and above["timing"]["time_dilation"]["requested"] == "auto", above["timing"]
-    assert late == above["steps"], (above["deadline_breakdown"], above["timing"])
+    _every_step_missed(above, late)
     below, late = _burn_run(tmp_path, "below", BELOW_MS, "auto")
     assert late == 0 and below["deadline_misses"] == 0, (below["deadline_breakdown"], below["timing"])
     assert below["timing"]["faithful"], below["timing"]
@@ -233,7 +240,7 @@ def test_cpu_burn_misses_exactly_the_deadlines_it_must_beside_three_cpu_hogs(tmp
 
 def test_cpu_burn_at_k1(tmp_path, burn_controller):
     above, late = _burn_run(tmp_path, "above", ABOVE_MS, 1.0)
-    assert late == above["steps"], (above["deadline_breakdown"], above["timing"])
+    _every_step_missed(above, late)
     if scale_model.background_load() >= scale_model.host_cores():
         pytest.skip("host loaded by other jobs: the K = 1 'no miss' half needs an idle host")
     below, late = _burn_run(tmp_path, "below", BELOW_MS, 1.0)

@@ -24,7 +24,7 @@ def bench_service(args) -> int:
 
     cfg = RunConfig(mode="service", map=args.map, agents=args.agents, steps=args.steps, seed=args.seed,
                     controller=args.controller, edge_processes=args.edge_processes, tpkt=args.tpkt,
-                    maps_dir=args.maps_dir).validate()
+                    maps_dir=args.maps_dir, time_dilation=args.time_dilation).validate()
     rss: dict[str, list[float]] = {}
 
     def sample(launch, t):
@@ -57,7 +57,13 @@ def bench_service(args) -> int:
         "rss_growth_max": round(growth, 4), "rss_growth_worst_process": worst,
         "rss_mb": {k: [round(v[1], 1), round(v[-1], 1)] for k, v in rss.items() if not k.startswith("edge/")}, "tnct": s["tnct"], "packets": s["packets"],
         "edge_cpu_ms_per_step": s.get("edge_cpu_ms_per_step"),
+        "time_dilation": s["timing"].get("dilation"), "timing_faithful": s["timing"].get("faithful"),
+        "timing": s["timing"], "wall_s": s["wall_s"],
     }
+    if args.batch_ul:
+        from services.runner.ul_compare import ul_beside_batch
+
+        row["ul_attempts_per_step"] = ul_beside_batch(cfg, s)
     if args.compare_controller:
         # Another controller's edge cost, same machine and run (e.g. local-gru beside local-astar).
         cmp_cfg = dataclasses.replace(cfg, controller=args.compare_controller, steps=args.compare_steps).validate()
@@ -129,5 +135,9 @@ def add_bench_service(bsub) -> None:
     p.add_argument("--compare-controller", default=None,
                    help="after the soak, the same soak with this controller (its edge CPU per step beside)")
     p.add_argument("--compare-steps", type=int, default=200)
+    p.add_argument("--time-dilation", default=None, metavar="K|auto",
+                   help="emulated clock K x slower than wall time, compute charged as CPU time (docs/scale.md)")
+    p.add_argument("--batch-ul", action=argparse.BooleanOptionalAction, default=True,
+                   help="also run batch mode at the same settings: UL attempts per step side by side")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=bench_service)

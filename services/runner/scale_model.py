@@ -6,11 +6,12 @@ Per role, CPU per step is linear in the agents N and the edge processes P,
 ``local-astar`` on board; docs/scale.md "The model"). On C usable cores the edges' local act,
 the router and the world share the cores; the channel and the cloud are serial after them:
 
-    fan-out = (P * edge + router + world) / C_eff        (must fit the UL window, ul x T_pkt)
+    fan-out = P * edge / C_edges + (router + world) / C_eff   (must fit the UL window, ul x T_pkt)
     step    = fan-out + channel + cloud                  (must fit the intent deadline)
 
 ``C_eff`` is what the run gets of the host's cores beside ``background`` other runnable
-processes (fair share: ``C * C / (C + background)``, at most C).
+processes (fair share: ``C * C / (C + background)``, at most C); ``C_edges`` the same with the
+background weighted by the edges' lower CPU priority (nice +5: 1 / EDGE_WEIGHT ~ 3x).
 """
 from __future__ import annotations
 
@@ -71,6 +72,11 @@ def background_load(samples: int = 5, interval_s: float = 0.02) -> float:
     return float(vals[len(vals) // 2])
 
 
+# Edge processes run at nice +5 (services/runner/service.py EDGE_NICE): each gets ~1/3 of the CPU
+# share of a background process at the run's own nice (CFS weight 1.25 per nice level: 1.25**5).
+EDGE_WEIGHT = 1.25 ** -5
+
+
 def effective_cores(cores: int, background: float) -> float:
     return min(float(cores), cores * cores / (cores + max(0.0, background)))
 
@@ -80,7 +86,8 @@ def predict(agents: int, edge_processes: int, tpkt: float, cores: int, backgroun
     """The model's step on this host, against the windows at dilation K (wall ms)."""
     cpu = role_cpu_ms(agents, edge_processes)
     c_eff = effective_cores(cores, background)
-    fanout = (edge_processes * cpu["edge"] + cpu["router"] + cpu["world"]) / c_eff
+    c_edges = effective_cores(cores, background / EDGE_WEIGHT)  # the edges' share beside the background
+    fanout = edge_processes * cpu["edge"] / c_edges + (cpu["router"] + cpu["world"]) / c_eff
     step = fanout + cpu["channel"] + cpu["cloud"]
     ul_ms, intent_ms = ul * tpkt * k * 1e3, intent * tpkt * k * 1e3
     return {"cores": cores, "background": round(background, 2), "effective_cores": round(c_eff, 3),

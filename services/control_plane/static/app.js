@@ -322,6 +322,23 @@ function showResult(id) {
     $(sel).href = `/experiments/${id}/${path}`; $(sel).dataset.open = `/experiments/${id}/${path}`;
   }
   $("#recording-link").dataset.filename = `${id}.mcap`;
+  showTiming(id);
+}
+
+// One line: whether a service run's timing was faithful (summary.timing), never a result computed
+// under overload shown as if it were not.
+async function showTiming(id) {
+  const el = $("#result-timing");
+  el.textContent = ""; el.className = "timing";
+  let tm = null;
+  try { tm = ((await api("GET", `/experiments/${id}/metrics`)) || {}).timing; } catch (e) { return; }
+  if (!tm || tm.faithful === undefined) return;
+  const r = tm.runnable || {};
+  const k = tm.dilation == null ? "" : ` at K=${tm.dilation}`;
+  el.textContent = tm.faithful
+    ? `timing faithful${k} (runnable ${r.mean} on ${tm.cores} cores)`
+    : `timing NOT faithful${k}: ${(tm.reasons || []).join("; ")}`;
+  el.classList.add(tm.faithful ? "ok" : "overload");
 }
 
 // ---- wiring ----------------------------------------------------------------------------------
