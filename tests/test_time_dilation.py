@@ -96,6 +96,15 @@ def test_overload_flag_rules():
     world["dilation_misses"] = 2
     r = timing_report(finals, world, 10, dil, cores=2, runnable=[1])
     assert not r["faithful"] and "K=3 is too small" in r["reasons"][0]
+    # the table cdc run prints says so
+    from services.runner.summary import format_summary
+
+    s = {"map": "m", "agents": 1, "steps": 10, "seed": 0, "controller": "pibt", "mode": "service", "tnct": 3,
+         "throughput": 0.3, "events": {"wall": 0, "vertex": 0, "edge": 0, "blocked": 0, "slip": 0, "waits": {}},
+         "deadline_misses": 0, "wall_s": 1.0, "timing": r}
+    assert "timing            NOT FAITHFUL (overloaded): 2 messages" in format_summary(s)
+    s["timing"] = timing_report(finals, {**world, "dilation_misses": 0}, 10, dil, cores=2, runnable=[1])
+    assert "timing            faithful (K=3)" in format_summary(s)
 
 
 # ------------------------------------------------------------------ bad input
