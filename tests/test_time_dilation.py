@@ -63,8 +63,8 @@ def test_emu_clock_charges_cpu_time_and_carries_an_overrun_into_the_next_step():
 def test_time_dilation_values():
     assert check_time_dilation(None) is None and check_time_dilation("auto") == "auto"
     assert check_time_dilation("2.5") == 2.5 and check_time_dilation(3) == 3.0
-    for bad in (0, -1, "0", "-2", "fast", float("nan"), float("inf"), True, [2]):
-        with pytest.raises(ConfigError, match=r"^time_dilation: must be a positive number or 'auto'"):
+    for bad in (0, -1, "0", "-2", "fast", float("nan"), float("inf"), 1e9, True, [2]):
+        with pytest.raises(ConfigError, match=r"^time_dilation: must be a positive number \(at most 1000\) or 'auto'"):
             check_time_dilation(bad)
 
 
@@ -125,7 +125,7 @@ def test_rest_time_dilation_422_and_overload_warning(tmp_path):
     try:
         with httpx.Client(base_url=srv.url, timeout=30) as c:
             ok = {"map": "gen:random:16x16:0.1:seed=2", "agents": 4, "steps": 5, "mode": "service"}
-            for bad in (0, -2, "fast", True, "0"):
+            for bad in (0, -2, "fast", True, "0", 1e9, {"k": 2}):
                 r = c.post("/experiments", json={**ok, "time_dilation": bad})
                 assert r.status_code == 422, r.text
                 assert r.json()["field"] == "time_dilation" and r.json()["detail"].startswith("time_dilation"), r.text

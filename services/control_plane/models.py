@@ -62,8 +62,8 @@ def _time_dilation(v: Any) -> Any:
         raise ValueError(f"must be a positive number or 'auto', got {v[:32]!r}")
     try:
         return check_time_dilation(v)
-    except ConfigError:
-        raise ValueError(f"must be a positive number or 'auto', got {v!r}") from None
+    except ConfigError as e:
+        raise ValueError(str(e).split(": ", 1)[1][:200]) from None
 
 
 RadioKey = Annotated[str, StringConstraints(min_length=1, max_length=64, pattern=r"^[a-z_][a-z0-9_]*$")]

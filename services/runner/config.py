@@ -137,6 +137,9 @@ class RunConfig:
         return cls(**d)
 
 
+MAX_DILATION = 1000.0  # a 100 ms step then lasts 100 s of wall time
+
+
 def check_time_dilation(value: Any) -> float | str | None:
     """``time_dilation`` as given (a flag's text, a JSON number or "auto"): a positive finite
     number, "auto" or None; anything else is a one-line error naming the field."""
@@ -144,13 +147,13 @@ def check_time_dilation(value: Any) -> float | str | None:
         return None
     if isinstance(value, str) and value.strip().lower() == "auto":
         return "auto"
-    bad = ConfigError(f"time_dilation: must be a positive number or 'auto', got {value!r}")
+    bad = ConfigError(f"time_dilation: must be a positive number (at most {MAX_DILATION:g}) or 'auto', got {value!r}")
     if isinstance(value, bool):
         raise bad
     try:
         k = float(value)
     except (TypeError, ValueError):
         raise bad from None
-    if not (k > 0) or k == float("inf"):
+    if not (0 < k <= MAX_DILATION):
         raise bad
     return k
