@@ -87,6 +87,7 @@ class EdgeLoop:
         self.steps_limit: int | None = None
         # the open step's emulated clock (time dilation: CPU-time accounting, services/bus/timing.py)
         self.clock = EmuClock()
+        self._wall_closed: tuple[int, str] | None = None  # (t, stage) of the last step a wall deadline closed
         self.stats = {"steps": 0, "ul_sent": 0, "dl_applied": 0, "dl_late": 0, "dl_missing": 0, "compute_s": [],
                       "dl_latency_s": [], "obs_latency_s": [], "late_messages": 0, "ul_after_deadline": 0,
                       "handler_cpu_s": 0.0, "handler_wall_s": 0.0, "dilation_misses": 0}
@@ -122,8 +123,10 @@ class EdgeLoop:
                 if where == CURRENT:
                     self._advance(kind, msg)
                 elif where == LATE and self.timing.emulated and kind in (Kind.GRANTS, Kind.DL) \
+                        and self._wall_closed == (t, "grants" if kind == Kind.GRANTS else "dl") \
                         and self.timing.on_time(self._arrival(msg), "ul" if kind == Kind.GRANTS else "dl"):
-                    # after the wall window, yet on time on the emulated clock: K too small here
+                    # the wall window closed the step waiting for it, yet it was on time on the
+                    # emulated clock: K too small for this host
                     self.stats["dilation_misses"] += 1
 
     def _start(self, msg: dict, t: int) -> None:
@@ -306,6 +309,7 @@ class EdgeLoop:
         ``newer``: the next step's observations came)."""
         st = self.cur
         if self.timing.emulated and not newer:  # the wall deadline passed: so did the emulated one
+            self._wall_closed = (st.t, st.stage)
             self.clock.arrive(self.timing.deadline_s({"grants": "ul"}.get(st.stage, st.stage)))
         if st.stage == "d2d" and not newer:  # d2d deadline: the UL goes out, unheard peers as zeros
             self._send_ul(st)
