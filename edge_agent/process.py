@@ -234,7 +234,7 @@ class EdgeLoop:
             # the channel in time and no DL will answer it, so act locally now, as the time keeper
             # would have, instead of sending it and waiting on till the DL deadline.
             self.stats["ul_after_deadline"] += 1
-            self._finish(st, st.local)
+            self._finish(st, st.local, ul_late=1)  # a missed step (the world counts it), not a quiet one
             return
         heard: dict[int, np.ndarray] = {}
         if st.hidden is not None:
@@ -319,11 +319,14 @@ class EdgeLoop:
         else:  # no grants came: nothing to send, act locally
             self._finish(st, st.local)
 
-    def _finish(self, st: _Step, logits: np.ndarray, dl_ok: np.ndarray | None = None, dl_late: int = 0) -> None:
+    def _finish(self, st: _Step, logits: np.ndarray, dl_ok: np.ndarray | None = None, dl_late: int = 0,
+                ul_late: int = 0) -> None:
         cpu0 = time.thread_time()
         actions = core.select(self.seed, st.obs, logits, self.controller.sample)
         self.clock.charge(time.thread_time() - cpu0)
         emu = {"emu_s": self.clock.now} if self.timing.emulated else {}
+        if ul_late:
+            emu["ul_late"] = ul_late
         self.node.publish(self.keys.intent(self.edge_index), Kind.INTENT, t=st.t, edge=self.edge_index,
                           ids=st.obs.agent_ids, actions=actions,
                           dl_ok=dl_ok if dl_ok is not None else _NO_IDS, compute_s=st.compute, dl_late=dl_late,

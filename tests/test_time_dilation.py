@@ -224,7 +224,8 @@ def _every_step_missed(s, cloud_late):
     """Every step missed; each one whose UL reached the cloud missed by its DL plan."""
     b = s["deadline_breakdown"]
     assert s["deadline_misses"] == s["steps"], (b, s["timing"])
-    assert cloud_late >= s["steps"] - b["ul_late"] - b["grants_late"] and cloud_late > 0, (b, s["timing"])
+    assert cloud_late >= s["steps"] - b["ul_late"] - b["grants_late"] - b["ul_not_sent"] and cloud_late > 0, \
+        (b, s["timing"])
 
 
 # X above the cloud deadline itself (60 ms of a 100 ms step): whatever the UL's timing, the DL plan

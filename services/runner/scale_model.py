@@ -76,6 +76,15 @@ def background_load(samples: int = 5, interval_s: float = 0.02) -> float:
 # share of a background process at the run's own nice (CFS weight 1.25 per nice level: 1.25**5).
 EDGE_WEIGHT = 1.25 ** -5
 
+# Bus transport is charged as wall latency / K, and on a loaded host a hop's wall latency is mostly
+# the wake-up's wait for a core: behind up to B / C background processes per core, one scheduler
+# slice (~3 ms) each. The UL path has six such wake-ups in series at most (observations world ->
+# router -> edge; state and grants world -> router -> channel -> router -> edge; the UL batch edge ->
+# router -> channel: three legs of two hops). A heuristic, set from one measurement (UL legs of
+# 35-105 ms of wall time beside 14 runnable processes on 2 cores), not a fitted model.
+UL_PATH_WAKEUPS = 6
+SLICE_MS = 3.0
+
 
 def effective_cores(cores: int, background: float) -> float:
     return min(float(cores), cores * cores / (cores + max(0.0, background)))
@@ -90,18 +99,22 @@ def predict(agents: int, edge_processes: int, tpkt: float, cores: int, backgroun
     fanout = edge_processes * cpu["edge"] / c_edges + (cpu["router"] + cpu["world"]) / c_eff
     step = fanout + cpu["channel"] + cpu["cloud"]
     ul_ms, intent_ms = ul * tpkt * k * 1e3, intent * tpkt * k * 1e3
+    wake_ms = UL_PATH_WAKEUPS * SLICE_MS * max(0.0, background) / cores
     return {"cores": cores, "background": round(background, 2), "effective_cores": round(c_eff, 3),
-            "fanout_ms": round(fanout, 2), "step_ms": round(step, 2), "ul_window_ms": round(ul_ms, 2),
+            "fanout_ms": round(fanout, 2), "step_ms": round(step, 2), "ul_wakeups_ms": round(wake_ms, 2),
+            "ul_window_ms": round(ul_ms, 2),
             "intent_window_ms": round(intent_ms, 2), "k": k,
-            "overload": fanout > MARGIN * ul_ms or step > MARGIN * intent_ms}
+            "overload": fanout > MARGIN * ul_ms or wake_ms > MARGIN * ul_ms or step > MARGIN * intent_ms}
 
 
 def auto_dilation(agents: int, edge_processes: int, tpkt: float, cores: int, background: float,
                   ul: float = 0.30, intent: float = 0.95) -> float:
-    """The smallest K (a multiple of :data:`K_STEP`, at least 1) at which the model's fan-out
-    fits :data:`MARGIN` of the UL window and its step :data:`MARGIN` of the intent window."""
+    """The smallest K (a multiple of :data:`K_STEP`, at least 1) at which the model's fan-out and
+    the UL path's wake-ups each fit :data:`MARGIN` of the UL window and its step :data:`MARGIN`
+    of the intent window."""
     p = predict(agents, edge_processes, tpkt, cores, background, 1.0, ul, intent)
-    need = max(1.0, p["fanout_ms"] / (MARGIN * p["ul_window_ms"]), p["step_ms"] / (MARGIN * p["intent_window_ms"]))
+    need = max(1.0, p["fanout_ms"] / (MARGIN * p["ul_window_ms"]), p["ul_wakeups_ms"] / (MARGIN * p["ul_window_ms"]),
+               p["step_ms"] / (MARGIN * p["intent_window_ms"]))
     return math.ceil(need / K_STEP - 1e-9) * K_STEP
 
 
@@ -138,6 +151,6 @@ def resolve_time_dilation(cfg):
     k = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background)
     return dataclasses.replace(cfg, time_dilation=k), {
         "requested": "auto", "k": k, "rule": f"smallest multiple of {K_STEP} (>= 1) putting the model's fan-out "
-                                             f"within {MARGIN:g} of the UL window and its step within {MARGIN:g} "
-                                             f"of the intent window",
+                                             f"and the UL path's wake-ups each within {MARGIN:g} of the UL window "
+                                             f"and its step within {MARGIN:g} of the intent window",
         "model": predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k)}

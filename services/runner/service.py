@@ -387,7 +387,10 @@ def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: Launch) -> dict:
                                      "clock_slips": len(world.get("clock_slips", [])),
                                      "ul_late": int(ch.get("ul_late_steps", 0)),
                                      "cloud_late": int(ch.get("cloud_late_steps", 0)),
-                                     "grants_late": int(ch.get("grants_late_steps", 0))}
+                                     "grants_late": int(ch.get("grants_late_steps", 0)),
+                                     # edges that got their grants after the UL deadline and sent no UL
+                                     "ul_not_sent": sum(int(f.get("stats", {}).get("ul_after_deadline", 0))
+                                                        for k, f in finals.items() if k.startswith("edge/"))}
     miss_steps = set(ch.get("late_steps", [])) | set(world.get("late_steps", []))
     summary["deadline_misses"] = max(summary["deadline_misses"], len(miss_steps))
     # Every intent an edge sent either arrived in time, arrived late, or is unaccounted for (a
