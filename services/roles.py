@@ -105,6 +105,6 @@ def run_cloud_role(config_path: str, endpoint: str, run_id: str, bus_config: str
     stats = {}
     try:
         stats = run_cloud(node, spec.make_cloud(cfg), grid, cfg.agents, cfg.seed, cfg.steps,
-                          hidden_dim=hidden_dim)
+                          hidden_dim=hidden_dim, timing=timing)
     finally:
         _finish(node, session, "cloud", _lite(stats))

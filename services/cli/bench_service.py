@@ -13,8 +13,9 @@ def bench_service(args) -> int:
     check_counts(args.ref_rounds, args.floor_steps, args.compare_steps)
     cfg = RunConfig(mode="service", map=args.map, agents=args.agents, steps=args.steps, seed=args.seed,
                     controller=args.controller, edge_processes=args.edge_processes, tpkt=args.tpkt,
-                    maps_dir=args.maps_dir).validate()
-    row = soak(cfg, args.ref_rounds, args.floor_steps, args.floor_bus, args.compare_controller, args.compare_steps)
+                    maps_dir=args.maps_dir, time_dilation=args.time_dilation).validate()
+    row = soak(cfg, args.ref_rounds, args.floor_steps, args.floor_bus, args.compare_controller, args.compare_steps,
+               batch_ul=args.batch_ul)
     if args.json:
         print(json.dumps(row))
     else:
@@ -43,5 +44,9 @@ def add_bench_service(bsub) -> None:
     p.add_argument("--compare-controller", default=None,
                    help="after the soak, the same soak with this controller (its edge CPU per step beside)")
     p.add_argument("--compare-steps", type=int, default=200)
+    p.add_argument("--time-dilation", default=None, metavar="K|auto",
+                   help="emulated clock K x slower than wall time, compute charged as CPU time (docs/scale.md)")
+    p.add_argument("--batch-ul", action=argparse.BooleanOptionalAction, default=True,
+                   help="also run batch mode at the same settings: UL attempts per step side by side")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=bench_service)

@@ -50,6 +50,8 @@ def _soak_row(cfg, s: dict, rss: dict[str, list[float]]) -> dict:
         "rss_growth_max": round(growth, 4), "rss_growth_worst_process": worst,
         "rss_mb": {k: [round(v[1], 1), round(v[-1], 1)] for k, v in rss.items() if not k.startswith("edge/")}, "tnct": s["tnct"], "packets": s["packets"],
         "edge_cpu_ms_per_step": s.get("edge_cpu_ms_per_step"),
+        "time_dilation": s["timing"].get("dilation"), "timing_faithful": s["timing"].get("faithful"),
+        "timing": s["timing"], "wall_s": s["wall_s"],
     }
 
 
@@ -101,13 +103,19 @@ def check_counts(ref_rounds: int, floor_steps: int, compare_steps: int) -> None:
 
 
 def soak(cfg, ref_rounds: int = 200, floor_steps: int = 200, floor_bus: bool = True,
-         compare_controller: str | None = None, compare_steps: int = 200) -> dict:
-    """The soak of ``cfg`` (a service-mode RunConfig) and its references: one row."""
+         compare_controller: str | None = None, compare_steps: int = 200, batch_ul: bool = False) -> dict:
+    """The soak of ``cfg`` (a service-mode RunConfig) and its references: one row (``batch_ul``:
+    batch mode at the same settings too, its UL attempts per step beside the soak's)."""
     from services.runner.service import run_service
 
     check_counts(ref_rounds, floor_steps, compare_steps)
     rss: dict[str, list[float]] = {}
-    row = _soak_row(cfg, run_service(cfg, faults=_rss_sampler(cfg.steps, rss)), rss)
+    s = run_service(cfg, faults=_rss_sampler(cfg.steps, rss))
+    row = _soak_row(cfg, s, rss)
+    if batch_ul:
+        from services.runner.ul_compare import ul_beside_batch
+
+        row["ul_attempts_per_step"] = ul_beside_batch(cfg, s)
     if compare_controller:
         # Another controller's edge cost, same machine and run (e.g. local-gru beside local-astar).
         cmp_cfg = dataclasses.replace(cfg, controller=compare_controller, steps=compare_steps).validate()
