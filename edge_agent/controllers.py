@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib
 
+from .astar_follow import AStarFollow
 from .local_astar import AStarPlain, LocalAStar
 from .local_gru import LocalGru, LocalGruNoIL
 from .stay import Stay
@@ -21,6 +22,7 @@ from .stay import Stay
 EDGE_CONTROLLERS: dict[str, type] = {
     "local-astar": LocalAStar,
     "astar-plain": AStarPlain,
+    "astar-follow": AStarFollow,
     "local-gru": LocalGru,
     "local-gru-noil": LocalGruNoIL,
     "stay": Stay,

@@ -37,6 +37,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Callable
 
+from edge_agent.astar_follow import AStarFollow
 from edge_agent.controllers import edge_ref
 from edge_agent.local_astar import AStarPlain, LocalAStar
 from edge_agent.local_gru import LocalGru, LocalGruNoIL
@@ -135,6 +136,9 @@ _ALL = [
                    "follow a shortest path (BFS/A*); no communication"),
     ControllerSpec("astar-plain", AStarPlain, None,
                    "the paper's local A* exactly: next move on the shortest path, no penalty, no escape"),
+    ControllerSpec("astar-follow", AStarFollow, None,
+                   "Follower's on-board planner alone: per-step re-planning with static (centrality) and dynamic "
+                   "(agents seen) cell costs"),
     ControllerSpec("local-gru", LocalGru, None,
                    "on-board CNN-GRU policy (behaviour cloning, then actor-critic); NumPy inference"),
     ControllerSpec("local-gru-noil", LocalGruNoIL, None,
