@@ -10,7 +10,7 @@ entering cost is Follower's (Skrynnik et al., AAAI-24, ``follower_cpp/planner.h`
 
 The search is bounded so that it fits the edge's per-step budget, for all hosted robots at
 once in whole-array NumPy: cost-to-go is exact under the static cost (one cost-weighted field
-per goal, :func:`~services.mapf.centrality.weighted_field`, its heuristic in Follower's A*);
+per goal, :func:`~services.mapf.centrality.weighted_fields`, its heuristic in Follower's A*);
 on top, a lookahead of ``horizon`` moves (value iteration on a ``(2*horizon+1)^2`` window
 around the robot) adds the dynamic cost: a plan's cost is the exact static-plus-dynamic cost
 of its first ``horizon`` moves plus the static cost-to-go from where they end. Dynamic counts
@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.mapf.centrality import static_cost, weighted_field
+from services.mapf.centrality import static_cost, weighted_fields
 from services.mapf.controller import Observation
 from services.mapf.fields import FieldCache
 from services.mapf.grid import Grid
@@ -66,21 +66,26 @@ class AStarFollow:
         self._fields: dict[int, np.ndarray] = {}  # goal -> padded static cost-to-go (this process)
         self._fov_offs: dict[int, np.ndarray] = {}
 
-    def _field_of(self, goal: int) -> np.ndarray:
-        f = self._fields.get(goal)
-        if f is None:
-            f = np.full(self.hp * self.wp, np.inf, np.float32)
-            f[self._to_pad] = weighted_field(self.grid.neighbors, self.cost, goal)
+    def _load_fields(self, goals: np.ndarray) -> None:
+        """Padded static cost-to-go of each goal not yet kept, one batched computation."""
+        new = [g for g in np.unique(goals).tolist() if g not in self._fields]
+        if not new:
+            return
+        rows = weighted_fields(self.grid, self.cost, new)
+        for g, row in zip(new, rows):
             if len(self._fields) >= max(64, 4 * len(self._goals)):
-                self._fields.pop(next(iter(self._fields)))
-            self._fields[goal] = f
-        return f
+                self._fields.pop(next(iter(self._fields)))  # (the oldest)
+            f = np.full(self.hp * self.wp, np.inf, np.float32)
+            f[self._to_pad] = row
+            self._fields[g] = f
 
     def _observe(self, obs: Observation) -> None:
         """New goals: their fields, counts reset; then this step's sightings counted."""
         changed = np.flatnonzero(obs.goals != self._goals)
+        if changed.size:
+            self._load_fields(obs.goals[changed])
         for r in changed:
-            self._field[r] = self._field_of(int(obs.goals[r]))
+            self._field[r] = self._fields[int(obs.goals[r])]
         self._seen[changed] = 0.0
         self._goals = obs.goals.copy()
         if not self.use_dynamic_cost:

@@ -63,7 +63,7 @@ def test_weighted_field_with_unit_costs_is_bfs():
     for goal in grid.free_cells[::97]:
         bfs = FieldCache(grid).field(goal).astype(np.float64)
         bfs[bfs >= 2**30] = np.inf
-        np.testing.assert_array_equal(weighted_field(grid.neighbors, unit, int(goal)), bfs)
+        np.testing.assert_array_equal(weighted_field(grid, unit, int(goal)), bfs)
 
 
 def test_shortest_path_when_no_costs_apply():

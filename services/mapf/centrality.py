@@ -8,10 +8,8 @@ the map: :func:`static_cost` computes it once per map per process (exact all-pai
 parallel: one bit per (source, target) pair, a whole BFS layer of every source in five ORs)
 and keeps it keyed by the map's content.
 
-:func:`weighted_field` is the cost-to-go to one goal under per-cell entering costs (every cost
->= 1), by Dijkstra with buckets of width 1: with every step costing at least 1, all cells whose
-distance lies in ``[k, k + 1)`` are final together, so each bucket is settled by whole-array
-operations instead of one heap pop per cell.
+:func:`weighted_fields` is the cost-to-go to goals under per-cell entering costs (Follower's
+A* heuristic under the static cost), for a batch of goals at once by whole-array sweeps.
 """
 from __future__ import annotations
 
@@ -77,33 +75,40 @@ def static_cost(grid: Grid) -> np.ndarray:
     return cost
 
 
-def weighted_field(neighbors: np.ndarray, cost: np.ndarray, goal: int) -> np.ndarray:
-    """(H*W,) float64 cost of the cheapest path from each cell to ``goal``, a path costing the
-    sum of ``cost`` over the cells it enters (the goal included, the start not); inf where the
-    goal cannot be reached. Every finite ``cost`` must be >= 1 (the bucket width)."""
-    size = neighbors.shape[0]
-    dist = np.full(size, np.inf)
-    if neighbors[goal, 0] < 0:
-        return dist
-    dist[goal] = 0.0
-    settled = np.zeros(size, bool)
-    bucket = np.array([goal], np.int64)
-    cand = np.zeros(0, np.int64)
-    level = 0.0
+def weighted_fields(grid: Grid, cost: np.ndarray, goals) -> np.ndarray:
+    """(len(goals), H*W) float64: row ``k`` is the cost of the cheapest path from each cell to
+    ``goals[k]``, a path costing the sum of ``cost`` over the cells it enters (the goal
+    included, the start not); inf where the goal cannot be reached (``cost`` inf on obstacles).
+
+    Bellman-Ford on the grid, every goal of the batch at once: each sweep pulls, for every
+    cell, the cheapest of its four neighbours' (cost-to-go + entering cost), a handful of
+    whole-array operations; it stops when a sweep changes nothing (after about as many sweeps
+    as the longest cheapest path has moves)."""
+    h, w = grid.height, grid.width
+    goals = np.asarray(goals, np.int64).reshape(-1)
+    k = len(goals)
+    c = np.full((h + 2, w + 2), np.inf)
+    c[1:-1, 1:-1] = np.asarray(cost, np.float64).reshape(h, w)
+    blocked = np.where(np.isinf(c[1:-1, 1:-1]), np.inf, 0.0)  # added to a sweep: obstacles stay inf
+    d = np.full((k, h + 2, w + 2), np.inf)
+    gr, gc = np.divmod(goals, w)
+    ok = ~grid.obstacles.ravel()[goals]
+    d[np.flatnonzero(ok), gr[ok] + 1, gc[ok] + 1] = 0.0
+    through = np.empty_like(d)
+    best = np.empty((k, h, w))
+    inner = d[:, 1:-1, 1:-1]
     while True:
-        settled[bucket] = True
-        nb = neighbors[bucket, 1:].ravel()
-        src = np.repeat(bucket, 4)
-        ok = nb >= 0
-        nb, src = nb[ok], src[ok]
-        ok = ~settled[nb]
-        nb, src = nb[ok], src[ok]
-        # Moving from cell nb to src enters src: the cost-to-go of nb through src.
-        np.minimum.at(dist, nb, dist[src] + cost[src])
-        cand = np.union1d(cand, nb)
-        if not cand.size:
-            return dist
-        d = dist[cand]
-        level = max(level + 1.0, float(np.floor(d.min())))
-        sel = d < level + 1.0
-        bucket, cand = cand[sel], cand[~sel]
+        np.add(d, c, out=through)
+        np.minimum(through[:, :-2, 1:-1], through[:, 2:, 1:-1], out=best)
+        np.minimum(best, through[:, 1:-1, :-2], out=best)
+        np.minimum(best, through[:, 1:-1, 2:], out=best)
+        np.add(best, blocked, out=best)
+        np.minimum(best, inner, out=best)
+        if np.array_equal(best, inner):
+            return inner.reshape(k, h * w).copy()
+        inner[...] = best
+
+
+def weighted_field(grid: Grid, cost: np.ndarray, goal: int) -> np.ndarray:
+    """:func:`weighted_fields` of one goal, (H*W,)."""
+    return weighted_fields(grid, cost, [goal])[0]
