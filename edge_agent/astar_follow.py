@@ -66,26 +66,26 @@ class AStarFollow:
         self._fields: dict[int, np.ndarray] = {}  # goal -> padded static cost-to-go (this process)
         self._fov_offs: dict[int, np.ndarray] = {}
 
-    def _load_fields(self, goals: np.ndarray) -> None:
-        """Padded static cost-to-go of each goal not yet kept, one batched computation."""
-        new = [g for g in np.unique(goals).tolist() if g not in self._fields]
-        if not new:
-            return
-        rows = weighted_fields(self.grid, self.cost, new)
-        for g, row in zip(new, rows):
-            if len(self._fields) >= max(64, 4 * len(self._goals)):
-                self._fields.pop(next(iter(self._fields)))  # (the oldest)
-            f = np.full(self.hp * self.wp, np.inf, np.float32)
-            f[self._to_pad] = row
-            self._fields[g] = f
+    def _fields_for(self, goals: np.ndarray) -> list[np.ndarray]:
+        """Padded static cost-to-go of each goal; those not kept yet in one batched computation.
+        The oldest kept fields are dropped past a bound (never one asked for here)."""
+        want = np.unique(goals).tolist()
+        got = {g: self._fields[g] for g in want if g in self._fields}
+        new = [g for g in want if g not in got]
+        if new:
+            for g, row in zip(new, weighted_fields(self.grid, self.cost, new)):
+                f = np.full(self.hp * self.wp, np.inf, np.float32)
+                f[self._to_pad] = row
+                got[g] = self._fields[g] = f
+            while len(self._fields) > max(64, 4 * len(self._goals)):
+                self._fields.pop(next(iter(self._fields)))
+        return [got[g] for g in goals.tolist()]
 
     def _observe(self, obs: Observation) -> None:
         """New goals: their fields, counts reset; then this step's sightings counted."""
         changed = np.flatnonzero(obs.goals != self._goals)
         if changed.size:
-            self._load_fields(obs.goals[changed])
-        for r in changed:
-            self._field[r] = self._fields[int(obs.goals[r])]
+            self._field[changed] = self._fields_for(obs.goals[changed])
         self._seen[changed] = 0.0
         self._goals = obs.goals.copy()
         if not self.use_dynamic_cost:

@@ -130,3 +130,16 @@ def test_lockstep_service_reproduces_batch(tmp_path):
     assert s["tnct"] == b["tnct"] > 0
     assert s["events"] == b["events"]
     assert s["steps"] == b["steps"] == 20
+
+
+def test_fields_kept_past_their_bound_stay_correct():
+    grid = resolve_map("random-32-32-20", "../shared/maps")
+    ctl = AStarFollow()
+    ctl.reset(grid, np.arange(2), FieldCache(grid), 0)
+    free = grid.free_cells
+    for k in range(0, 200, 2):  # more goals than the bound keeps, old ones coming back
+        goals = np.array([free[k % 150], free[(7 * k) % 150]])
+        rows = ctl._fields_for(goals)
+        for g, f in zip(goals, rows):
+            want = weighted_field(grid, ctl.cost, int(g))
+            np.testing.assert_allclose(f[ctl._to_pad], want.astype(np.float32))
