@@ -46,7 +46,7 @@ def test_too_many_agents_for_a_map_is_a_one_line_error():
     assert_usage_error(r.returncode, r.stderr, "--agents")
 
 
-@pytest.mark.parametrize("controller", ["local-astar", "local-gru", "pibt"])
+@pytest.mark.parametrize("controller", ["local-astar", "local-gru", "astar-follow", "pibt"])
 def test_an_episode_reports_pogemas_throughput(controller):
     r = run_episode(set_map("random", 2), 16, controller, seed=2, steps=64)
     assert 0 < r["avg_throughput"] < 16 and r["steps"] == 64
