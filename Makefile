@@ -29,6 +29,9 @@ $(STAMP): pyproject.toml Makefile tools/mcap-ts/package-lock.json
 	# The PostgreSQL server for tests/test_api_postgres.py (a throwaway server per test run; skipped where apt is absent).
 	command -v initdb >/dev/null 2>&1 || ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || ! command -v apt-get >/dev/null 2>&1 || \
 		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null)
+	# The Prometheus server for tests/test_prometheus.py (the test starts its own and stops it by PID; skipped where apt is absent).
+	command -v prometheus >/dev/null 2>&1 || ! command -v apt-get >/dev/null 2>&1 || \
+		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq prometheus >/dev/null)
 	# The official TypeScript MCAP reader (@mcap/core's McapIndexedReader, what Foxglove seeks with)
 	# and Foxglove's published JSON Schemas, for the recording tests (tools/mcap-ts; Node.js >= 18).
 	command -v npm >/dev/null 2>&1 || ! command -v apt-get >/dev/null 2>&1 || \

@@ -102,6 +102,7 @@ class ServiceRun:
         self._wrap = wrap
         self.bus_config = bus_config
         self.child_endpoint = child_endpoint
+        self.metrics = None  # the run's Prometheus endpoint (services/runner/prometheus.py), if asked for
         (self.run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
 
     # ------------------------------------------------------------------ processes
@@ -215,15 +216,27 @@ class ServiceRun:
 
 def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None = None,
                 stop: threading.Event | None = None, run_dir: str | Path | None = None,
-                faults: Callable[["ServiceRun", int], None] | None = None, **launch_kwargs) -> dict:
+                faults: Callable[["ServiceRun", int], None] | None = None, metrics_port: int | None = None,
+                metrics_linger_s: float = 0.0, **launch_kwargs) -> dict:
     """Run one service-mode experiment to the end; returns the same summary as batch mode plus
     ``latency``, ``deadline_misses`` and ``packets.lost_deadline``. ``faults(launch, t)`` is
-    called after each step (tests inject process kills there)."""
+    called after each step (tests inject process kills there). ``metrics_port``: serve the run's
+    Prometheus metrics on 127.0.0.1 (0: any free port; the address goes to ``metrics.json`` in the
+    run directory) and, at the end, keep serving until one scrape of the final values (at most
+    ``metrics_linger_s``; docs/metrics.md)."""
     from services.runner.recording import BusRecorder
 
     launch = ServiceRun(cfg, run_dir, **launch_kwargs)
+    if metrics_port is not None:
+        from services.runner.prometheus import RunMetrics
+
+        launch.metrics = RunMetrics(launch, metrics_port)
     t_start = time.perf_counter()
-    launch.start()
+    try:
+        launch.start()
+    except BaseException:
+        _close_metrics(launch, 0.0)
+        raise
     rec_path = cfg.record or str(launch.run_dir / "recording.mcap")
     recorder = BusRecorder(rec_path, cfg, launch.node, launch.keys, bus=cfg.record_bus)
     bar = None
@@ -262,12 +275,16 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
             _drain(launch, finals, on_step, bar, recorder, timeout=0.1)
         finals["_missing"] = sorted(want - set(finals))
         _emit_steps(finals, on_step, force=True)  # steps still waiting for the channel's counts
+    except BaseException:
+        _close_metrics(launch, 0.0)
+        raise
     finally:
         if bar:
             bar.close()
         launch.stop()
         recorder.close()
     if "world" not in finals:
+        _close_metrics(launch, 0.0)
         raise ServiceError(f"service: the world sent no final report (last step {last_t}); "
                            f"see {launch.run_dir}/world.log")
     summary = finals["world"]["summary"]
@@ -277,7 +294,20 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
     summary["run_dir"] = str(launch.run_dir)
     summary["plot"] = _plot(summary, launch.run_dir)
     (launch.run_dir / "summary.json").write_text(json.dumps(summary))
+    if launch.metrics is not None:
+        launch.metrics.on_summary(summary)
+    _close_metrics(launch, metrics_linger_s)
     return summary
+
+
+def _close_metrics(launch: "ServiceRun", linger_s: float) -> None:
+    """Stop the run's metrics endpoint (after one scrape of the final values, at most ``linger_s``)."""
+    m, launch.metrics = launch.metrics, None
+    if m is not None:
+        try:
+            m.linger(linger_s)
+        finally:
+            m.close()
 
 
 # How long a world step message waits for the channel's counts of the same step before it is handed
@@ -316,6 +346,7 @@ def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
     last = None
     link = finals.setdefault("_link", {})
     pending = finals.setdefault("_pending", deque())
+    metrics = launch.metrics
     item = launch.node.get(timeout)
     while item is not None:
         kind, msg, recv_ns, key = item
@@ -331,13 +362,19 @@ def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
                 for k, v in counts.items():
                     if isinstance(v, (int, float)):
                         tot[k] = tot.get(k, 0) + v
+                if metrics is not None:
+                    metrics.on_channel_counts(counts)
             elif src == "world":
                 pending.append((time.monotonic(), msg))
+                if metrics is not None:
+                    metrics.on_world_step(msg)
                 last = int(msg["t"])
                 if bar:
                     bar.update(1)
         item = launch.node.get(0)
     _emit_steps(finals, on_step)
+    if metrics is not None:
+        metrics.queues(launch.node.inbox.qsize(), len(pending))
     return last
 
 

@@ -1,0 +1,123 @@
+"""Prometheus metrics: a real Prometheus server (Debian's ``prometheus``) scrapes a live service run
+and its counters equal the run summary's counts exactly; the control plane's ``/metrics``."""
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import time
+import urllib.parse
+import urllib.request
+
+import pytest
+
+from services.runner.config import RunConfig
+from services.runner.service import run_service
+from tests.helpers import pids_gone
+
+PROMETHEUS = shutil.which("prometheus")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _query(base: str, expr: str) -> dict[tuple, float]:
+    """An instant query; a bare selector reads the last scraped value (the endpoint has gone by now,
+    and Prometheus marks a vanished target's series stale: an instant selector would find nothing)."""
+    if expr.startswith("cdc_"):
+        expr = f"last_over_time({expr}[1h])"
+    url = f"{base}/api/v1/query?" + urllib.parse.urlencode({"query": expr})
+    with urllib.request.urlopen(url, timeout=10) as r:
+        body = json.load(r)
+    assert body["status"] == "success", body
+    return {tuple(sorted((k, v) for k, v in row["metric"].items() if k not in ("instance", "job", "__name__"))):
+            float(row["value"][1]) for row in body["data"]["result"]}
+
+
+def _one(base: str, expr: str) -> float:
+    rows = _query(base, expr)
+    assert len(rows) == 1, (expr, rows)
+    return next(iter(rows.values()))
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+@pytest.mark.skipif(PROMETHEUS is None, reason="needs Debian's prometheus package (make setup installs it)")
+def test_prometheus_scrape_equals_the_run_summary(tmp_path):
+    from services.bus.session import client
+
+    metrics_port, prom_port = _free_port(), _free_port()
+    (tmp_path / "prometheus.yml").write_text(
+        "global:\n  scrape_interval: 1s\n  scrape_timeout: 900ms\n"
+        "scrape_configs:\n  - job_name: cdc\n    static_configs:\n"
+        f"      - targets: ['127.0.0.1:{metrics_port}']\n")
+    prom = subprocess.Popen([PROMETHEUS, f"--config.file={tmp_path / 'prometheus.yml'}",
+                             f"--storage.tsdb.path={tmp_path / 'tsdb'}",
+                             f"--web.listen-address=127.0.0.1:{prom_port}"],
+                            stdout=open(tmp_path / "prometheus.log", "wb"), stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{prom_port}"
+    garbage = 3
+
+    def faults(launch, t):  # a few undecodable messages for the world: bad messages counted exactly
+        if t == 5:
+            s = client(launch.endpoint)
+            for _ in range(garbage):
+                s.put(launch.keys.intent(0), b"\x00garbage\xff")
+            s.close()
+
+    try:
+        deadline = time.monotonic() + 60
+        while True:  # Prometheus is ready
+            try:
+                with urllib.request.urlopen(f"{base}/-/ready", timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                pass
+            assert prom.poll() is None and time.monotonic() < deadline, (tmp_path / "prometheus.log").read_text()
+            time.sleep(0.2)
+        cfg = RunConfig(mode="service", agents=16, steps=300, seed=7, edge_processes=2, controller="pibt",
+                        rch=0.5, lockstep=True)
+        s = run_service(cfg, run_dir=tmp_path / "svc", faults=faults, metrics_port=metrics_port,
+                        metrics_linger_s=30.0)
+        assert json.loads((tmp_path / "svc" / "metrics.json").read_text())["address"] == f"127.0.0.1:{metrics_port}"
+        # the launcher served until a scrape of the final values: Prometheus has them
+        rid = s["run_id"]
+        sel = f'{{run_id="{rid}"}}'
+        deadline = time.monotonic() + 10
+        while _query(base, f"cdc_run_finished{sel}") != {(("run_id", rid),): 1.0}:
+            assert time.monotonic() < deadline, "the final scrape never reached Prometheus"
+            time.sleep(0.3)
+        assert s["steps"] == 300 and s["packets"]["attempted"] > 0
+        assert _one(base, f"cdc_steps_total{sel}") == s["steps"]
+        assert _one(base, f"cdc_tasks_completed_total{sel}") == s["tnct"] > 0
+        assert _one(base, f"cdc_step_duration_seconds_count{sel}") == s["steps"]
+        assert _one(base, f"cdc_packets_attempted_total{sel}") == s["packets"]["attempted"]
+        assert _one(base, f"cdc_packets_delivered_total{sel}") == s["packets"]["delivered"]
+        lost = _query(base, f"cdc_packets_lost_total{sel}")
+        assert lost == {(("cause", "fbl"), ("run_id", rid)): s["packets"]["lost_fbl"],
+                        (("cause", "deadline"), ("run_id", rid)): s["packets"]["lost_deadline"]}
+        assert _one(base, f"cdc_deadline_misses_total{sel}") == s["deadline_misses"]
+        assert _one(base, f"cdc_missing_intents_total{sel}") == s["deadline_breakdown"]["missing_intents"]
+        bad = _query(base, f"cdc_bad_messages_total{sel}")
+        assert {dict(k)["process"]: v for k, v in bad.items()} == s["bad_messages"]
+        assert s["bad_messages"]["world"] == garbage
+        # every process's resident memory was scraped while the run went on
+        rss = _query(base, f"max_over_time(cdc_process_resident_memory_bytes{sel}[10m])")
+        assert {dict(k)["process"] for k in rss} == {"launcher", "world", "channel", "cloud", "edge/0", "edge/1"}
+        assert all(v > 10e6 for v in rss.values())
+        # the endpoint is gone after the run
+        with pytest.raises(OSError):
+            urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=2)
+    finally:
+        prom.terminate()
+        try:
+            prom.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            prom.kill()
+            prom.wait(timeout=10)
+    assert pids_gone([prom.pid])
