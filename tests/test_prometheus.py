@@ -84,7 +84,7 @@ def test_prometheus_scrape_equals_the_run_summary(tmp_path):
                         rch=0.5, lockstep=True)
         s = run_service(cfg, run_dir=tmp_path / "svc", faults=faults, metrics_port=metrics_port,
                         metrics_linger_s=30.0)
-        assert json.loads((tmp_path / "svc" / "metrics.json").read_text())["address"] == f"127.0.0.1:{metrics_port}"
+        assert not (tmp_path / "svc" / "metrics.json").exists()  # (it named the endpoint while it served)
         # the launcher served until a scrape of the final values: Prometheus has them
         rid = s["run_id"]
         sel = f'{{run_id="{rid}"}}'
@@ -121,3 +121,63 @@ def test_prometheus_scrape_equals_the_run_summary(tmp_path):
             prom.kill()
             prom.wait(timeout=10)
     assert pids_gone([prom.pid])
+
+
+def _families(text: str) -> dict:
+    from prometheus_client.parser import text_string_to_metric_families
+
+    return {f.name: f for f in text_string_to_metric_families(text)}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_control_plane_metrics_relay_a_running_service_experiment(tmp_path):
+    import httpx
+
+    from services.control_plane.serverproc import ServerProcess
+
+    srv = ServerProcess(tmp_path / "runs", max_parallel=1, token="s3cret").start()
+    try:
+        with httpx.Client(base_url=srv.url, timeout=30, headers={"Authorization": "Bearer s3cret"}) as c:
+            assert httpx.get(f"{srv.url}/metrics").status_code == 401  # behind the token like every read
+            fam = _families(c.get("/metrics").text)
+            assert fam["cdc_experiments"].samples and fam["process_resident_memory_bytes"].samples[0].value > 10e6
+            cfg = {"map": "gen:random:16x16:0.1:seed=2", "agents": 8, "steps": 80, "seed": 1, "mode": "service",
+                   "tpkt": 0.1, "controller": "pibt", "edge_processes": 2}
+            r = c.post("/experiments", json=cfg)
+            assert r.status_code == 201, r.text
+            eid = r.json()["id"]
+            deadline = time.monotonic() + 120
+            seen = None
+            while time.monotonic() < deadline:
+                fam = _families(c.get("/metrics").text)
+                steps = [s for s in fam.get("cdc_steps", Metric0).samples
+                         if s.name == "cdc_steps_total" and s.labels.get("experiment") == eid]
+                if steps and steps[0].value > 0:
+                    seen = fam
+                    break
+                time.sleep(0.3)
+            assert seen is not None, "the running experiment's metrics never appeared in /metrics"
+            procs = {s.labels["process"] for s in seen["cdc_process_resident_memory_bytes"].samples
+                     if s.labels["experiment"] == eid}
+            assert procs >= {"launcher", "world", "channel", "cloud", "edge/0", "edge/1"}
+            targets = c.get("/metrics/targets").json()
+            assert [t["labels"] for t in targets] == [{"experiment": eid}]
+            assert targets[0]["targets"][0].startswith("127.0.0.1:")
+            running = {s.labels["status"]: s.value for s in seen["cdc_experiments"].samples}
+            assert running["running"] == 1
+            deadline = time.monotonic() + 120
+            while c.get(f"/experiments/{eid}").json()["status"] not in ("completed", "failed", "stopped"):
+                assert time.monotonic() < deadline
+                time.sleep(0.3)
+            assert c.get(f"/experiments/{eid}").json()["status"] == "completed"
+            fam = _families(c.get("/metrics").text)
+            status = {s.labels["status"]: s.value for s in fam["cdc_experiments"].samples}
+            assert status["completed"] == 1 and status["running"] == 0
+            assert "cdc_steps" not in fam and c.get("/metrics/targets").json() == []  # the run's endpoint is gone
+    finally:
+        srv.stop()
+
+
+class Metric0:
+    samples: list = []

@@ -216,12 +216,13 @@ def create_app(settings: Settings | None = None, start_dispatcher: bool = True) 
         return JSONResponse({"detail": str(exc.detail), "field": None, "errors": []}, status_code=exc.status_code,
                             headers=getattr(exc, "headers", None))
 
-    from .routers import experiments, live, sweeps
+    from .routers import experiments, live, metrics, sweeps
 
     app.include_router(experiments.router)
     app.include_router(sweeps.router)
     app.include_router(live.router)
     app.include_router(live.health_router)
+    app.include_router(metrics.router)
 
     app.add_middleware(FastReads)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")

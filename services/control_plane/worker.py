@@ -170,7 +170,10 @@ class Worker:
             self.on_service_step(msg, state)
 
         try:
-            s = run_service(cfg, progress=False, on_step=on_step, stop=self.stop, run_dir=self.run_dir)
+            # The run's Prometheus metrics on a free loopback port (GET /metrics of the control plane
+            # relays them); CDC_METRICS_LINGER_S: wait that long at the end for a scrape of the final values.
+            s = run_service(cfg, progress=False, on_step=on_step, stop=self.stop, run_dir=self.run_dir,
+                            metrics_port=0, metrics_linger_s=float(os.environ.get("CDC_METRICS_LINGER_S") or 0))
         except Exception as e:
             if not self.stop.is_set():
                 raise

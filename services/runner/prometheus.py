@@ -5,7 +5,7 @@ and every process's final report: it turns them into Prometheus metrics on one l
 (``/metrics``), so the role processes need no HTTP server of their own. What only a process knows
 at its end (bad bus messages, handler errors) is counted when its final report arrives; the
 processes' resident memory is read from ``/proc`` at each scrape (by PID: the launcher started
-them). The address is written to ``<run_dir>/metrics.json``.
+them). The address is written to ``<run_dir>/metrics.json`` while the endpoint serves.
 """
 from __future__ import annotations
 
@@ -115,7 +115,8 @@ class RunMetrics:
         self.address = f"{host}:{self.port}"
         self._thread = threading.Thread(target=self.server.serve_forever, name="metrics-http", daemon=True)
         self._thread.start()
-        (Path(launch.run_dir) / "metrics.json").write_text(json.dumps({"address": self.address,
+        self._address_file = Path(launch.run_dir) / "metrics.json"
+        self._address_file.write_text(json.dumps({"address": self.address,
                                                                        "path": "/metrics"}))
 
     # ------------------------------------------------------------------ feeding
@@ -155,6 +156,8 @@ class RunMetrics:
         return self._scraped_after_final.wait(timeout_s)
 
     def close(self) -> None:
+        """Stop serving; the address file goes too (it names a live endpoint only)."""
+        self._address_file.unlink(missing_ok=True)
         self.server.shutdown()
         self.server.server_close()
         self._thread.join(timeout=5)
