@@ -181,3 +181,15 @@ def test_control_plane_metrics_relay_a_running_service_experiment(tmp_path):
 
 class Metric0:
     samples: list = []
+
+
+@pytest.mark.parametrize("argv, field", [(["--metrics-port", "9"], "--metrics-port"),
+                                         (["--mode", "service", "--metrics-port", "70000"], "--metrics-port"),
+                                         (["--mode", "service", "--metrics-port", "0", "--metrics-linger", "-1"],
+                                          "--metrics-linger")])
+def test_cli_metrics_flags_bad_input(argv, field, capsys):
+    from services.cli import main
+
+    assert main(["run", "--agents", "4", "--steps", "2", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"cdc: error: {field}:") and "\n" not in err

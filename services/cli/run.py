@@ -11,7 +11,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     from services.runner.summary import format_summary
 
     cfg = config_from_args(args)
-    summary = run_experiment(cfg, progress=not args.json)
+    if args.metrics_port is not None and not 0 <= args.metrics_port <= 65535:
+        raise ValueError(f"--metrics-port: {args.metrics_port} is not a port number (0-65535)")
+    if args.metrics_port is not None and cfg.mode != "service":
+        raise ValueError("--metrics-port: only a service-mode run serves metrics (--mode service)")
+    if args.metrics_linger < 0:
+        raise ValueError(f"--metrics-linger: must be >= 0, got {args.metrics_linger}")
+    summary = run_experiment(cfg, progress=not args.json, metrics_port=args.metrics_port,
+                             metrics_linger_s=args.metrics_linger)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -28,4 +35,9 @@ def register(sub) -> None:
     p = sub.add_parser("run", help="run one experiment and print its summary")
     add_run_flags(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--metrics-port", type=int, default=None, metavar="PORT",
+                   help="service mode: serve Prometheus metrics on 127.0.0.1:PORT (0: any free port, "
+                        "written to <run_dir>/metrics.json; docs/metrics.md)")
+    p.add_argument("--metrics-linger", type=float, default=0.0, metavar="S",
+                   help="with --metrics-port: at the end, serve until one scrape of the final values (at most S s)")
     p.set_defaults(func=cmd_run)

@@ -71,14 +71,15 @@ def config_from_profile(path: str) -> RunConfig:
     return RunConfig.from_dict({**prof.get("config", {}), "mode": "service"}).validate()
 
 
-def run_experiment(cfg: RunConfig, progress: bool) -> dict:
-    """One experiment in its mode; the summary. ``progress``: a bar (batch, on a terminal) or the service run's."""
+def run_experiment(cfg: RunConfig, progress: bool, **service_kwargs) -> dict:
+    """One experiment in its mode; the summary. ``progress``: a bar (batch, on a terminal) or the service run's;
+    ``service_kwargs``: for a service run (e.g. ``metrics_port``, see services/runner/service.py)."""
     import sys
 
     if cfg.mode != "batch":
         from services.runner.service import run_service
 
-        return run_service(cfg, progress=progress)
+        return run_service(cfg, progress=progress, **service_kwargs)
     from services.runner.batch import BatchRun
     from services.runner.threads import one_thread
 
