@@ -193,3 +193,24 @@ def test_cli_metrics_flags_bad_input(argv, field, capsys):
     assert main(["run", "--agents", "4", "--steps", "2", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"cdc: error: {field}:") and "\n" not in err
+
+
+def test_metrics_port_in_use_is_a_one_line_error(tmp_path):
+    from services.runner.prometheus import RunMetrics
+
+    class Launch:
+        run_id, run_dir, procs = "r1", tmp_path, {}
+
+    m = RunMetrics(Launch(), 0)
+    try:
+        with pytest.raises(ValueError, match=rf"^metrics_port: cannot listen on 127.0.0.1:{m.port} "):
+            RunMetrics(Launch(), m.port)
+        with pytest.raises(ValueError, match="^metrics_host: 0.0.0.0 is not a loopback address"):
+            RunMetrics(Launch(), 0, host="0.0.0.0")
+        with urllib.request.urlopen(f"http://{m.address}/metrics", timeout=5) as r:
+            text = r.read().decode()
+        assert 'cdc_process_up{process="launcher",run_id="r1"} 1.0' in text
+        assert 'cdc_packets_lost_total{cause="deadline",run_id="r1"} 0.0' in text
+    finally:
+        m.close()
+    assert not (tmp_path / "metrics.json").exists()

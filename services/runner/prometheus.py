@@ -110,7 +110,10 @@ class RunMetrics:
                 self._scraped_after_final.set()
             return out
 
-        self.server: WSGIServer = make_server(host, port, counting, handler_class=_QuietHandler)
+        try:
+            self.server: WSGIServer = make_server(host, port, counting, handler_class=_QuietHandler)
+        except OSError as e:
+            raise ValueError(f"metrics_port: cannot listen on {host}:{port} ({e.strerror or e})") from None
         self.port = self.server.server_port
         self.address = f"{host}:{self.port}"
         self._thread = threading.Thread(target=self.server.serve_forever, name="metrics-http", daemon=True)
