@@ -71,16 +71,26 @@ class Result:
                 f"mode={r['mode']!r}, seed={r['seed']})")
 
 
-def run(config: RunConfig | dict | None = None, *, progress: bool = False, **overrides) -> Result:
+def run(config: RunConfig | dict | None = None, *, progress: bool = False, metrics_port: int | None = None,
+        metrics_linger_s: float = 0.0, **overrides) -> Result:
     """Run one experiment in its mode (``mode="batch"`` or ``"service"``) and return its :class:`Result`.
 
     ``run(RunConfig(...))``, ``run({"agents": 16, ...})`` or ``run(agents=16, steps=32, seed=1)``;
     keyword arguments override the config's fields. ``progress``: a bar on a terminal (batch) or the
-    service run's progress lines."""
+    service run's progress lines. ``metrics_port`` (service mode): serve the run's Prometheus metrics
+    on 127.0.0.1 (0: any free port), lingering at most ``metrics_linger_s`` for a final scrape
+    (docs/metrics.md)."""
     from services.runner.flags import run_experiment
 
     cfg = as_config(config, **overrides)
-    summary = run_experiment(cfg, progress=progress)
+    if metrics_port is not None and not 0 <= metrics_port <= 65535:
+        raise ConfigError(f"--metrics-port: {metrics_port} is not a port number (0-65535)")
+    if metrics_port is not None and cfg.mode != "service":
+        raise ConfigError("--metrics-port: only a service-mode run serves metrics (--mode service)")
+    if metrics_linger_s < 0:
+        raise ConfigError(f"--metrics-linger: must be >= 0, got {metrics_linger_s}")
+    extra = {} if metrics_port is None else {"metrics_port": metrics_port, "metrics_linger_s": metrics_linger_s}
+    summary = run_experiment(cfg, progress=progress, **extra)
     return Result(raw=summary, recording=summary.get("recording") or cfg.record)
 
 
