@@ -68,6 +68,12 @@ def test_prometheus_scrape_equals_the_run_summary(tmp_path):
             for _ in range(garbage):
                 s.put(launch.keys.intent(0), b"\x00garbage\xff")
             s.close()
+        if t == 100:  # mid-run, hold the launcher until Prometheus has scraped every process's memory once
+            # (a lockstep run of 300 steps can end within a few scrape intervals on an idle machine)
+            sel = f'{{run_id="{launch.run_id}"}}'
+            until = time.monotonic() + 20
+            while len(_query(base, f"cdc_process_resident_memory_bytes{sel}")) < 6 and time.monotonic() < until:
+                time.sleep(0.2)
 
     try:
         deadline = time.monotonic() + 60

@@ -66,7 +66,7 @@ def test_every_command_module_is_in_the_one_table():
 
     listed = {g.__name__.rsplit(".", 1)[1] for g in commands.GROUPS}
     listed |= {f.__module__.rsplit(".", 1)[1] for f in bench.FAMILIES}
-    here = {p.stem for p in Path(cli.__file__).parent.glob("*.py")} - {"__init__", "__main__", "commands"}
+    here = {p.stem for p in Path(cli.__file__).parent.glob("*.py")} - {"__init__", "__main__", "commands", "errors"}
     assert here == listed
     assert all(callable(g.register) for g in commands.GROUPS)
 
