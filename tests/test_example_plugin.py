@@ -332,7 +332,7 @@ def test_rest_lists_good_plugins_beside_a_broken_one_and_rejects_it_with_422(bro
 def test_the_plugin_bench_runs_the_same_episode_both_ways():
     """The measurement behind "the plugin path adds <= 2 %": both sides give the same summary, and
     the registry is left as it was. (The 2 % bound itself is judged by the bench's own run,
-    ``python -m services.experiments.plugin_bench``: on a shared two-core machine the wall time of
+    ``cdc bench plugin``: on a shared two-core machine the wall time of
     a 50 ms episode varies by more than that from run to run.)"""
     from services.experiments.plugin_bench import PLUGIN_NAME, measure
 

@@ -12,13 +12,11 @@ warm as in a sweep worker); the verdict is the ratio of the median wall times (m
 machine). The one-time lookup (entry-point scan, plugin import, probe), which a process
 pays once for all its episodes, is measured apart. Both sides must produce identical summaries.
 
-Run: ``python -m services.experiments.plugin_bench [--repeats 9] [--agents 64] [--steps 256]``
-(prints one JSON object; exit 1 if the bound is missed).
+Run: ``cdc bench plugin [--repeats 9] [--agents 64] [--steps 256] [--json]`` (exit 1 if the bound is
+missed or the two sides disagree).
 """
 from __future__ import annotations
 
-import argparse
-import json
 import statistics
 import sys
 import tempfile
@@ -95,22 +93,3 @@ def measure(repeats: int = 9, map_spec: str = "gen:random:32x32:0.2:seed=1", age
             "bound": 1 + BOUND, "ok": ratio <= 1 + BOUND,
             "same_results": results[builtin] == results[PLUGIN_NAME],
             "tnct": results[builtin][0], "lookup_once_ms": round(lookup_s * 1e3, 2)}
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m services.experiments.plugin_bench", description=__doc__.splitlines()[0])
-    p.add_argument("--repeats", type=int, default=9)
-    p.add_argument("--map", default="gen:random:32x32:0.2:seed=1")
-    p.add_argument("--agents", type=int, default=64)
-    p.add_argument("--steps", type=int, default=256)
-    p.add_argument("--seed", type=int, default=0)
-    a = p.parse_args(argv)
-    if a.repeats < 1:
-        p.error("--repeats: must be >= 1")
-    out = measure(a.repeats, a.map, a.agents, a.steps, a.seed)
-    print(json.dumps(out, indent=2))
-    return 0 if out["ok"] and out["same_results"] else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())
