@@ -147,7 +147,7 @@ class AirInterface:
         self.scheduler = make_scheduler(scheduler_name, grid, cfg, self.num_agents, self.fov)
         self.scheduler_name = scheduler_name
         self.dl_allocator = make_dl_allocator(dl_allocator)
-        self._ul_table = ul_bits_table(self.fov * self.fov - 1, cfg.hidden_dim)
+        self._ul_table = ul_bits_table(self.fov * self.fov - 1, cfg.hidden_dim, cfg.ul_content)
         self._dl_table = dl_bits_table(self.fov * self.fov - 1, cfg.dl_payload)
 
     # ------------------------------------------------------------------ helpers
@@ -161,9 +161,10 @@ class AirInterface:
 
     def _lookup(self, table: np.ndarray, counts: np.ndarray, direction: str) -> np.ndarray:
         if counts.size and counts.max() >= table.shape[0]:
-            grow = ul_bits_table if direction == "ul" else dl_bits_table
-            arg = self.config.hidden_dim if direction == "ul" else self.config.dl_payload
-            table = grow(int(counts.max()), arg)
+            if direction == "ul":
+                table = ul_bits_table(int(counts.max()), self.config.hidden_dim, self.config.ul_content)
+            else:
+                table = dl_bits_table(int(counts.max()), self.config.dl_payload)
         return table[counts]
 
     def ul_bits(self, peer_counts) -> np.ndarray:

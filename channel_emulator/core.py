@@ -37,6 +37,7 @@ class ChannelCore:
         # Scheduling sizes follow what the edges really send: controllers without recurrent
         # state carry no hidden vectors (the FBL draw always charges the real bytes anyway).
         overrides.setdefault("hidden_dim", int(hidden_dim))
+        overrides["ul_content"] = getattr(cfg, "ul_content", "paper")  # scheduling sizes follow the UL content
         radio = RadioConfig(**overrides)
         self.radio = radio
         self.air = AirInterface(grid, radio, cfg.scheduler, float(cfg.rch), int(cfg.agents), int(cfg.seed),

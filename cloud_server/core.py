@@ -19,10 +19,14 @@ class Belief:
         self.positions = np.full(num_agents, -1, np.int64)
         self.last_seen = np.full(num_agents, -1, np.int64)
         self.hidden = None if d_h is None else np.zeros((num_agents, d_h), np.float32)
+        # This step's reported pre-sampled local intents (intents ULs), -1 where none arrived: an
+        # intent is the action of the step it was drawn for, so it never goes stale into the next.
+        self.intents = np.full(num_agents, -1, np.int64)
 
     def update(self, t: int, ul: dict[int, bytes], width: int) -> tuple[np.ndarray, int]:
         """Apply delivered UL packets (agent -> bytes). Returns (reported mask, undecodable count)."""
         reported = np.zeros(self.n, bool)
+        self.intents = np.full(self.n, -1, np.int64)
         bad = 0
         for _, data in sorted(ul.items()):
             try:
@@ -36,13 +40,19 @@ class Belief:
             self.positions[ids[ok]] = rc[ok, 0] * width + rc[ok, 1]
             self.last_seen[ids[ok]] = t
             reported[ids[ok]] = True
-            if msg.hidden is not None and self.hidden is not None and msg.hidden.shape[1] == self.hidden.shape[1]:
+            if msg.intents is not None:
+                self.intents[ids[ok]] = msg.intents[ok]
+                if msg.hidden is not None and self.hidden is not None and ok[0] \
+                        and msg.hidden.shape[1] == self.hidden.shape[1]:
+                    self.hidden[ids[0]] = msg.hidden[0]  # an intents UL carries the sender's own h_t only
+            elif msg.hidden is not None and self.hidden is not None and msg.hidden.shape[1] == self.hidden.shape[1]:
                 self.hidden[ids[ok]] = msg.hidden[ok]
         return reported, bad
 
     def view(self, t: int, goals: np.ndarray, reported: np.ndarray, answer: np.ndarray) -> CloudView:
         return CloudView(t, self.positions.copy(), self.last_seen.copy(), np.asarray(goals, np.int64).copy(),
-                         reported, answer, None if self.hidden is None else self.hidden.copy())
+                         reported, answer, None if self.hidden is None else self.hidden.copy(),
+                         self.intents.copy())
 
 
 def dl_packets(t: int, controller: CloudController, view: CloudView, peers_of: dict[int, np.ndarray]) -> dict[int, bytes]:

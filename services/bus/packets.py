@@ -18,6 +18,14 @@ UL (edge -> cloud), ``k = 1 + #FOV peers`` agents (the sender first)::
 so with d_h = 128 an agent costs 16 + 32 + 1024 + 32 = 1104 bit plus a few bytes of msgpack
 framing (array / bin headers).
 
+An intents UL (``--ul-content intents``) appends one field, the k pre-sampled local intents
+packed 3 bits each (``ceil(3 k / 8)`` bytes, big-endian bit order, sender first)::
+
+    [VERSION, KIND_UL, header, ids, pos, hidden_q | nil, scales | nil, intents]
+
+and its hidden payload, when present, is the sender's own row only (1 x d_h). A paper or
+positions UL has no intents field, so its bytes are exactly the 7-field packet above.
+
 DL (cloud -> edge), ``k = 1 + #FOV peers`` agents (the receiver first)::
 
     [VERSION, KIND_DL, header, ids, payload, scales | nil]
@@ -46,6 +54,7 @@ KIND_DL = 2
 PAYLOAD_ACTIONS = 0
 PAYLOAD_LOGITS = 1
 N_ACTIONS = 5
+INTENT_BITS = 3  # an action index 0..4 fits 3 bits
 
 _UL_HDR = struct.Struct("<IH")
 _DL_HDR = struct.Struct("<IHB")
@@ -64,7 +73,8 @@ class UlPacket:
     sender_pos: np.ndarray  # (2,) int64 row, col
     peer_ids: np.ndarray  # (k-1,) int64
     peer_pos: np.ndarray  # (k-1, 2) int64
-    hidden: np.ndarray | None  # (k, d_h) float32 dequantized (sender first), or None
+    hidden: np.ndarray | None  # (k, d_h) float32 dequantized (sender first; (1, d_h) with intents), or None
+    intents: np.ndarray | None = None  # (k,) int64 pre-sampled local intents (sender first), intents ULs only
 
     @property
     def ids(self) -> np.ndarray:
@@ -150,9 +160,29 @@ def dequantize_rows(q: np.ndarray, scale: np.ndarray) -> np.ndarray:
     return out
 
 
-def encode_ul(t: int, sender_id: int, sender_pos, peer_ids, peer_pos, hidden=None) -> bytes:
+def pack_intents(intents) -> bytes:
+    """k action indices in [0, 4] -> ``ceil(3 k / 8)`` bytes, 3 bits each, most significant first."""
+    a = np.asarray(intents)
+    if a.ndim != 1 or (a.size and (not np.issubdtype(a.dtype, np.integer) or a.min() < 0 or a.max() >= N_ACTIONS)):
+        raise WireError(f"intents: must be integers in [0, {N_ACTIONS - 1}]")
+    bits = ((a.astype(np.uint8)[:, None] >> np.arange(INTENT_BITS - 1, -1, -1, dtype=np.uint8)) & 1).ravel()
+    return np.packbits(bits).tobytes()
+
+
+def unpack_intents(data: bytes, k: int) -> np.ndarray:
+    if len(data) != (INTENT_BITS * k + 7) // 8:
+        raise WireError(f"wire: field intents has {len(data)} bytes for {k} agents")
+    bits = np.unpackbits(np.frombuffer(data, np.uint8))[:INTENT_BITS * k].reshape(k, INTENT_BITS)
+    a = (bits.astype(np.int64) << np.arange(INTENT_BITS - 1, -1, -1)).sum(axis=1)
+    if k and a.max() >= N_ACTIONS:
+        raise WireError("wire: intent out of range")
+    return a
+
+
+def encode_ul(t: int, sender_id: int, sender_pos, peer_ids, peer_pos, hidden=None, intents=None) -> bytes:
     """One UL packet. ``sender_pos``: (row, col); ``peer_ids``: (k-1,); ``peer_pos``: (k-1, 2);
-    ``hidden``: (k, d_h) float32 (sender first) or None."""
+    ``hidden``: (k, d_h) float32 (sender first) or None; ``intents``: (k,) pre-sampled actions
+    (sender first) for an intents UL, whose ``hidden`` is then the sender's own (1, d_h) or None."""
     t = _check_uint("t", t, _U32_MAX)
     ids = _u16_array("peer_ids", np.concatenate([[_check_uint("sender_id", sender_id, _U16_MAX)],
                                                   np.asarray(peer_ids, dtype=np.int64).ravel()]))
@@ -168,13 +198,20 @@ def encode_ul(t: int, sender_id: int, sender_pos, peer_ids, peer_pos, hidden=Non
         d_h, qb, sb = 0, None, None
     else:
         h = np.asarray(hidden, dtype=np.float32)
-        if h.ndim != 2 or h.shape[0] != k:
-            raise WireError(f"hidden: must be ({k}, d_h) for {k} agents, got {h.shape}")
+        rows = k if intents is None else 1
+        if h.ndim != 2 or h.shape[0] != rows:
+            raise WireError(f"hidden: must be ({rows}, d_h), got {h.shape}")
         d_h = _check_uint("hidden d_h", h.shape[1], _U16_MAX)
         q, s = quantize_rows(h)
         qb, sb = q.tobytes(), s.astype("<f4").tobytes()
     hdr = _UL_HDR.pack(t, d_h)
-    return msgpack.packb([VERSION, KIND_UL, hdr, ids.tobytes(), pos.tobytes(), qb, sb], use_bin_type=True)
+    fields = [VERSION, KIND_UL, hdr, ids.tobytes(), pos.tobytes(), qb, sb]
+    if intents is not None:
+        it = np.asarray(intents).reshape(-1)
+        if it.shape != (k,):
+            raise WireError(f"intents: must be ({k},) for {k} agents, got {it.shape}")
+        fields.append(pack_intents(it))
+    return msgpack.packb(fields, use_bin_type=True)
 
 
 def encode_dl(t: int, receiver_id: int, agent_ids, logits=None, actions=None) -> bytes:
@@ -207,7 +244,7 @@ def encode_dl(t: int, receiver_id: int, agent_ids, logits=None, actions=None) ->
     return msgpack.packb([VERSION, KIND_DL, hdr, ids.tobytes(), payload, sb], use_bin_type=True)
 
 
-def _unpack(data: bytes, kind: int, n_fields: int) -> list:
+def _unpack(data: bytes, kind: int, n_fields: int | tuple[int, ...]) -> list:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise WireError(f"wire: expected bytes, got {type(data).__name__}")
     try:
@@ -220,8 +257,9 @@ def _unpack(data: bytes, kind: int, n_fields: int) -> list:
         raise WireError(f"wire: version {msg[0]!r}, expected {VERSION}")
     if msg[1] != kind or isinstance(msg[1], bool):
         raise WireError(f"wire: message kind {msg[1]!r}, expected {kind}")
-    if len(msg) != n_fields:
-        raise WireError(f"wire: malformed message ({len(msg)} fields, expected {n_fields})")
+    allowed = (n_fields,) if isinstance(n_fields, int) else n_fields
+    if len(msg) not in allowed:
+        raise WireError(f"wire: malformed message ({len(msg)} fields, expected {' or '.join(map(str, allowed))})")
     return msg
 
 
@@ -234,7 +272,7 @@ def _bin(name: str, v, size: int | None = None) -> bytes:
 
 
 def decode_ul(data: bytes) -> UlPacket:
-    msg = _unpack(data, KIND_UL, 7)
+    msg = _unpack(data, KIND_UL, (7, 8))
     hdr = _bin("header", msg[2], _UL_HDR.size)
     t, d_h = _UL_HDR.unpack(hdr)
     ids_b = _bin("ids", msg[3])
@@ -243,15 +281,17 @@ def decode_ul(data: bytes) -> UlPacket:
     k = len(ids_b) // 2
     ids = np.frombuffer(ids_b, dtype="<u2").astype(np.int64)
     pos = np.frombuffer(_bin("pos", msg[4], 4 * k), dtype="<u2").astype(np.int64).reshape(k, 2)
+    intents = unpack_intents(_bin("intents", msg[7]), k) if len(msg) == 8 else None
+    rows = k if intents is None else 1
     if d_h == 0:
         if msg[5] is not None or msg[6] is not None:
             raise WireError("wire: hidden payload present with d_h = 0")
         hidden = None
     else:
-        q = np.frombuffer(_bin("hidden", msg[5], k * d_h), dtype=np.int8).reshape(k, d_h)
-        s = np.frombuffer(_bin("scales", msg[6], 4 * k), dtype="<f4")
+        q = np.frombuffer(_bin("hidden", msg[5], rows * d_h), dtype=np.int8).reshape(rows, d_h)
+        s = np.frombuffer(_bin("scales", msg[6], 4 * rows), dtype="<f4")
         hidden = dequantize_rows(q, s)
-    return UlPacket(int(t), int(ids[0]), pos[0].copy(), ids[1:].copy(), pos[1:].copy(), hidden)
+    return UlPacket(int(t), int(ids[0]), pos[0].copy(), ids[1:].copy(), pos[1:].copy(), hidden, intents)
 
 
 def decode_dl(data: bytes) -> DlPacket:

@@ -81,6 +81,9 @@ class CloudView:
     reported: np.ndarray  # (N,) bool: position refreshed by a UL delivered this step
     answer: np.ndarray  # (N,) bool: agents the cloud may send a DL to this step (DL-granted)
     hidden: np.ndarray | None = None  # (N, d_h) float32 last reported hidden states, if any
+    # (N,) int64 pre-sampled local intents reported by this step's intents ULs, -1 where none
+    # arrived (None: a view built without a belief); for a planner that treats them as moving obstacles
+    intents: np.ndarray | None = None
 
 
 @runtime_checkable

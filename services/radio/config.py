@@ -30,7 +30,16 @@ nf_db               7.0            receiver noise figure (dB), both directions
 p_tx_ul_dbm         -10.0          robot transmit power per RB (dBm)
 p_tx_dl_dbm         -5.0           AP transmit power per RB (dBm)
 c_ul, c_dl          None           RB budgets per step; None = K_o = round(r_ch * N)
-                                   (the paper's K_o orthogonal channels)
+                                   (the paper's K_o orthogonal channels); c_dl None
+                                   follows dl_budget; c_dl may not exceed C_UL
+dl_budget           k_o            how C_DL is set when c_dl is None: "k_o" (C_DL = K_o,
+                                   every existing controller, paper-literal) or
+                                   "binding" (C_DL = min(K_o, round(dl_share * N)):
+                                   below K_o whenever r_ch > dl_share)
+dl_share            0.25           DL RBs per agent under dl_budget "binding" (0.25:
+                                   C_DL < K_o at r_ch >= 0.5)
+ul_content          paper          what a UL carries (set from the run's ul_content):
+                                   paper | intents | positions (docs/radio.md)
 shadowing           True           static log-normal shadowing per run (seeded),
                                    spatially correlated (preset correlation distances)
 fading              True           per-step Rayleigh block fading, |h|^2 ~ Exp(1)
@@ -52,6 +61,8 @@ from .pathloss import PathLossModel, get_preset
 
 
 BLOCKLENGTHS = ("slot", "tpkt")
+DL_BUDGETS = ("k_o", "binding")
+UL_CONTENTS = ("paper", "intents", "positions")  # services.radio.messages.UL_CONTENTS
 
 
 class RadioConfigError(ValueError):
@@ -81,6 +92,9 @@ class RadioConfig:
     target_reliability: float = 0.99
     hidden_dim: int = 128
     dl_payload: str = "logits"
+    dl_budget: str = "k_o"
+    dl_share: float = 0.25
+    ul_content: str = "paper"
     max_rbs_per_sender: int = 4
 
     def __post_init__(self) -> None:
@@ -130,6 +144,11 @@ class RadioConfig:
             raise RadioConfigError(f"hidden_dim: must be an integer in [0, 65535], got {self.hidden_dim!r}")
         if self.dl_payload not in ("logits", "actions"):
             raise RadioConfigError(f"dl_payload: must be 'logits' or 'actions', got {self.dl_payload!r}")
+        if self.dl_budget not in DL_BUDGETS:
+            raise RadioConfigError(f"dl_budget: must be one of {', '.join(DL_BUDGETS)}, got {self.dl_budget!r}")
+        finite("dl_share", 0.0, 1.0, lo_open=False)
+        if self.ul_content not in UL_CONTENTS:
+            raise RadioConfigError(f"ul_content: must be one of {', '.join(UL_CONTENTS)}, got {self.ul_content!r}")
         if isinstance(self.max_rbs_per_sender, bool) or not isinstance(self.max_rbs_per_sender, (int, np.integer)) \
                 or self.max_rbs_per_sender < 1:
             raise RadioConfigError(f"max_rbs_per_sender: must be an integer >= 1, got {self.max_rbs_per_sender!r}")
@@ -163,12 +182,18 @@ class RadioConfig:
 
     def budgets(self, num_agents: int, rch: float) -> tuple[int, int, int]:
         """``(K_o, C_UL, C_DL)`` for ``num_agents`` and channel ratio ``rch``:
-        ``K_o = round(rch * N)`` senders; budgets default to ``K_o`` RBs."""
+        ``K_o = round(rch * N)`` senders; budgets default to ``K_o`` RBs, C_DL under
+        ``dl_budget="binding"`` to ``min(K_o, round(dl_share * N))``."""
         rch = check_rch(rch)
         n = check_num_agents(num_agents)
         k = int(round(rch * n))
         c_ul = k if self.c_ul is None else int(self.c_ul)
-        c_dl = k if self.c_dl is None else int(self.c_dl)
+        if self.c_dl is not None:
+            c_dl = int(self.c_dl)
+        elif self.dl_budget == "binding":
+            c_dl = min(k, int(round(float(self.dl_share) * n)))
+        else:
+            c_dl = k
         return k, c_ul, c_dl
 
     def resolve_ap(self, obstacles: np.ndarray) -> tuple[int, int]:

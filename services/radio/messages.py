@@ -19,12 +19,22 @@ from services.bus import packets
 MAX_PEERS = 1024
 
 
+UL_CONTENTS = ("paper", "intents", "positions")
+
+
 @lru_cache(maxsize=4096)
-def ul_bits(num_peers: int, hidden_dim: int = 128) -> int:
-    """Bits of a UL packet from a sender with ``num_peers`` FOV peers (``hidden_dim`` 0: no hidden)."""
+def ul_bits(num_peers: int, hidden_dim: int = 128, content: str = "paper") -> int:
+    """Bits of a UL packet from a sender with ``num_peers`` FOV peers (``hidden_dim`` 0: no hidden).
+    ``content``: ``paper`` (everyone's hidden state), ``intents`` (everyone's 3-bit intent, the
+    sender's own hidden state when ``hidden_dim``), ``positions`` (no hidden, no intents)."""
     k = int(num_peers) + 1
-    hidden = np.zeros((k, hidden_dim), np.float32) if hidden_dim else None
-    data = packets.encode_ul(0, 0, (0, 0), np.zeros(k - 1, np.int64), np.zeros((k - 1, 2), np.int64), hidden)
+    if content not in UL_CONTENTS:
+        raise ValueError(f"ul_content: must be one of {', '.join(UL_CONTENTS)}, got {content!r}")
+    intents = np.zeros(k, np.int64) if content == "intents" else None
+    rows = 1 if content == "intents" else k
+    hidden = np.zeros((rows, hidden_dim), np.float32) if hidden_dim and content != "positions" else None
+    data = packets.encode_ul(0, 0, (0, 0), np.zeros(k - 1, np.int64), np.zeros((k - 1, 2), np.int64), hidden,
+                             intents)
     return 8 * len(data)
 
 
@@ -43,9 +53,9 @@ def dl_bits(num_peers: int, payload: str = "logits") -> int:
 
 
 @lru_cache(maxsize=64)
-def ul_bits_table(max_peers: int, hidden_dim: int = 128) -> np.ndarray:
+def ul_bits_table(max_peers: int, hidden_dim: int = 128, content: str = "paper") -> np.ndarray:
     """``table[p]`` = UL bits with ``p`` peers, for p in 0..max_peers (read-only int64 array)."""
-    t = np.array([ul_bits(p, hidden_dim) for p in range(int(max_peers) + 1)], dtype=np.int64)
+    t = np.array([ul_bits(p, hidden_dim, content) for p in range(int(max_peers) + 1)], dtype=np.int64)
     t.setflags(write=False)
     return t
 

@@ -108,7 +108,10 @@ class BatchRun:
         the edge controller's ``logits``: the LinkStep, or None without a cloud side."""
         if self.link is None:
             return None
-        return self.link.step(obs, logits, hidden=edge_core.d2d_hidden(self.edge, obs))
+        intents = None
+        if self.cfg.ul_content == "intents":  # drawn before the UL: the action taken when no DL arrives
+            intents = edge_core.local_intents(self.cfg.seed, obs, logits, self.edge.sample)
+        return self.link.step(obs, logits, hidden=edge_core.d2d_hidden(self.edge, obs), intents=intents)
 
     def apply(self, obs, actions: np.ndarray, link_step=None, t0: float | None = None) -> StepRecord:
         """Execute ``actions`` (the step's moves, chosen on ``obs``) in the world, then record the step."""

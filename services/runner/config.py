@@ -38,6 +38,10 @@ class RunConfig:
     rch: float = 1.0
     channel: str = "fbl"
     radio: dict[str, Any] = field(default_factory=dict)  # RadioConfig overrides by field name
+    # What a UL carries: "paper" (sender + FOV peers' positions and int8 hidden states; the default,
+    # paper-literal), "intents" (positions and pre-sampled 3-bit local intents, the sender's own
+    # hidden state only for a cloud controller that reads it), "positions" (positions only).
+    ul_content: str = "paper"
     # Cloud controller knobs.
     tau_ms: float = 20.0  # ODrM* wall-clock budget per step
     # Service mode.
@@ -91,10 +95,21 @@ class RunConfig:
         if self.radio.get("blocklength") == "tpkt" and "t_pkt_s" not in self.radio:
             # the paper-literal n = eta * B_RB * T_pkt counts this run's control step
             self.radio = {**self.radio, "t_pkt_s": float(self.tpkt)}
+        from services.radio.messages import UL_CONTENTS
+
+        if self.ul_content not in UL_CONTENTS:
+            raise ConfigError(f"ul_content: must be one of {', '.join(UL_CONTENTS)}, got {self.ul_content!r}")
+        if "ul_content" in self.radio:
+            raise ConfigError("radio.ul_content: set by the run's ul_content (--ul-content), not a radio override")
         try:
-            RadioConfig(**self.radio)
+            radio = RadioConfig(**self.radio)
         except TypeError as e:  # e.g. a list where a number belongs
             raise ConfigError(f"radio: {e}") from None
+        if not (0.0 <= float(self.rch) <= 1.0) or self.rch != self.rch:
+            raise ConfigError(f"rch: must be in [0, 1], got {self.rch}")
+        if radio.c_dl is not None and radio.c_dl > self._c_ul(radio):
+            raise ConfigError(f"radio.c_dl: DL budget {radio.c_dl} RBs exceeds the RB budget "
+                              f"C_UL = {self._c_ul(radio)}")
         if self.channel not in CHANNELS:
             raise ConfigError(f"channel: must be one of {', '.join(CHANNELS)}, got {self.channel!r}")
         if not (0.0 <= float(self.rch) <= 1.0) or self.rch != self.rch:
@@ -110,6 +125,13 @@ class RunConfig:
         if self.edge_processes > self.agents:
             raise ConfigError(f"edge_processes: {self.edge_processes} processes for {self.agents} agents")
         return self
+
+    def _c_ul(self, radio) -> int:
+        """C_UL, the RB budget a DL budget may not exceed (K_o unless radio.c_ul sets it); an agent
+        count the radio refuses is named by the checks that own it, so it never bounds here."""
+        if radio.c_ul is not None:
+            return int(radio.c_ul)
+        return int(round(float(self.rch) * self.agents))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

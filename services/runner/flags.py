@@ -32,6 +32,8 @@ def add_run_flags(p: argparse.ArgumentParser, mode_default: str = "batch") -> No
     p.add_argument("--channel", choices=["fbl", "ideal"], default=d.channel)
     p.add_argument("--radio", action="append", default=[], metavar="FIELD=VALUE",
                    help="radio parameter override, e.g. --radio f0_ghz=3.5 (repeatable; see docs/radio.md)")
+    p.add_argument("--ul-content", default=d.ul_content, metavar="paper|intents|positions",
+                   help="what a UL carries: peers' hidden states (paper), 3-bit intents, or positions only")
     p.add_argument("--tau-ms", type=float, default=d.tau_ms, help="cloud planner wall-clock budget per step")
     p.add_argument("--tpkt", type=float, default=d.tpkt, help="service mode: control-step duration (s)")
     p.add_argument("--lockstep", action="store_true", help="service mode: no deadlines; reproduces batch mode")
@@ -58,7 +60,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     return RunConfig(map=args.map, agents=args.agents, steps=args.steps, seed=args.seed, controller=args.controller,
                      local=getattr(args, "local", None), mode=args.mode, scen=args.scen, maps_dir=args.maps_dir, fov=args.fov, eps_stay=args.eps_stay,
                      eps_side=args.eps_side, eps_back=args.eps_back, scheduler=args.scheduler, rch=args.rch,
-                     channel=args.channel, radio=parse_radio_overrides(args.radio), tau_ms=args.tau_ms,
+                     channel=args.channel, radio=parse_radio_overrides(args.radio),
+                     ul_content=getattr(args, "ul_content", RunConfig.ul_content), tau_ms=args.tau_ms,
                      tpkt=args.tpkt, lockstep=args.lockstep, edge_processes=args.edge_processes,
                      record=args.record, record_bus=args.record_bus).validate()
 

@@ -54,22 +54,29 @@ class CloudLink:
             hidden_dim = edge.hidden_dim(CONTROLLERS[cfg.edge_controller].make_edge())
         self.hidden_dim = int(hidden_dim)
         self.cloud = CONTROLLERS[cfg.controller].make_cloud(cfg) if cloud is None else cloud
-        self.channel = ChannelCore(grid, cfg, hidden_dim=self.hidden_dim,
+        self.ul_content = getattr(cfg, "ul_content", "paper")
+        # Under intents the sender's own h_t rides along only for a cloud that reads it.
+        self.sender_hidden = bool(getattr(self.cloud, "reads_sender_hidden", False))
+        self.channel = ChannelCore(grid, cfg, hidden_dim=edge.ul_hidden_dim(self.ul_content, self.hidden_dim,
+                                                                            self.sender_hidden),
                                    defer_dl=bool(getattr(self.cloud, "allocates", False)))
         self.cloud.reset(grid, cfg.agents, cache, cfg.seed)
         self.belief = Belief(cfg.agents, self.hidden_dim or None)
         self.totals = empty_packets()
 
     def step(self, obs: Observation, local: np.ndarray, goals: np.ndarray | None = None,
-             hidden: np.ndarray | None = None) -> LinkStep:
+             hidden: np.ndarray | None = None, intents: np.ndarray | None = None) -> LinkStep:
         """``hidden``: h_t of every agent (rows of ``obs``; ``edge_agent.core.d2d_hidden``), or None
-        for an edge controller without recurrent state. In batch mode every FOV peer is heard."""
+        for an edge controller without recurrent state; ``intents``: every agent's pre-sampled
+        local intent (``edge_agent.core.local_intents``), needed under ``ul_content="intents"``.
+        In batch mode every FOV peer is heard."""
         t, n = obs.t, obs.n
         ch = self.channel
         ul_ids, _ = ch.begin(t, obs.positions)
         granted = np.zeros(n, bool)
         granted[ul_ids] = True
-        ul = edge.ul_packets(obs, granted, hidden, self.grid.width)
+        ul = edge.ul_packets(obs, granted, hidden, self.grid.width, content=self.ul_content, intents=intents,
+                             sender_hidden=self.sender_hidden)
         delivered_ul, answer = ch.uplink(t, ul)
         reported, _ = self.belief.update(t, delivered_ul, self.grid.width)
         answer_mask = np.zeros(n, bool)
@@ -97,6 +104,7 @@ class CloudLink:
     def summary(self) -> dict:
         out = {"packets": dict(self.totals)}
         out["packets"].update(self.channel.link_totals())
+        out["packets"]["ul"]["content"] = self.ul_content
         if hasattr(self.cloud, "summary"):
             out["cloud"] = self.cloud.summary()
         return out
