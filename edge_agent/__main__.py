@@ -27,6 +27,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--tpkt", type=float, required=True)
     p.add_argument("--air-s", type=float, default=1e-3)
     p.add_argument("--lockstep", action="store_true")
+    p.add_argument("--ul-content", choices=["paper", "intents", "positions"], default="paper")
+    p.add_argument("--sender-hidden", action="store_true", help="intents ULs carry the sender's own h_t")
     p.add_argument("--bus-config", default=None)
     return p.parse_args(argv)
 
@@ -69,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     gc.freeze()
     try:
         stats = run_edge(node, args.edge_index, agents, controller, grid, int(cfg["seed"]), timing,
-                         has_cloud=args.cloud_mode != "none", cloud_mode=args.cloud_mode, parts=parts)
+                         has_cloud=args.cloud_mode != "none", cloud_mode=args.cloud_mode, parts=parts,
+                         ul_content=args.ul_content, sender_hidden=args.sender_hidden)
     finally:
         try:
             node.publish(node.keys.metrics, "metrics", t=-1, source=f"edge/{args.edge_index}", final=True,

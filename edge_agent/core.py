@@ -67,6 +67,12 @@ def local_intents(seed: int, obs: Observation, local: np.ndarray, sample: bool) 
     return select(seed, obs, local, sample)
 
 
+def d2d_width(content: str, hidden_dim: int) -> int:
+    """Columns of the d2d payload per agent: d_h under ``paper`` (0: nothing to exchange), 1 (the
+    intent) under ``intents``, 0 under ``positions``."""
+    return int(hidden_dim) if content == "paper" else (1 if content == "intents" else 0)
+
+
 def d2d_payload(content: str, hidden: np.ndarray | None, intents: np.ndarray | None) -> np.ndarray | None:
     """What an edge tells its FOV peers' edges over d2d, per row of ``obs``: h_t under ``paper``
     (None without recurrent state), the intents as an (n, 1) float32 column under ``intents``,

@@ -44,13 +44,15 @@ LIVE_POLL_S = POLL_S  # lockstep d2d wait: how often an edge re-checks which nee
 
 class _Step:
     __slots__ = ("t", "t0", "obs", "local", "compute", "stage", "deadline", "hidden", "heard", "granted",
-                 "needed", "sources", "granted_ns")
+                 "needed", "sources", "granted_ns", "ul_hidden", "intents")
 
-    def __init__(self, t, t0, obs, local, compute, hidden=None):
+    def __init__(self, t, t0, obs, local, compute, hidden=None, ul_hidden=None, intents=None):
         self.t, self.t0, self.obs, self.local, self.compute = t, t0, obs, local, compute
         self.stage = "local"
         self.deadline: int | None = None
-        self.hidden = hidden  # h_t of the hosted agents (obs rows), or None without recurrent state
+        self.hidden = hidden  # the d2d payload of the hosted agents (obs rows; core.d2d_payload), or None
+        self.ul_hidden = hidden if ul_hidden is None else ul_hidden  # their h_t for the UL
+        self.intents = intents  # their pre-sampled local intents (ul_content "intents")
         self.heard: dict[int, tuple] = {}  # source edge -> (ids, hidden) heard over d2d this step
         self.granted = None
         self.needed = None  # ids of granted agents' FOV peers hosted elsewhere
@@ -62,7 +64,8 @@ class EdgeLoop:
     """One edge process's step logic (thread-safe; fed by :meth:`on_message`)."""
 
     def __init__(self, node: Node, edge_index: int, agent_ids: range, controller, grid: Grid, seed: int,
-                 timing: StepTiming, has_cloud: bool, cloud_mode: str, parts: list[range] | None = None):
+                 timing: StepTiming, has_cloud: bool, cloud_mode: str, parts: list[range] | None = None,
+                 ul_content: str = "paper", sender_hidden: bool = False):
         """``parts``: every edge's agents (``services.bus.keys.edge_partition``), for the d2d
         exchange; None: this edge hosts every agent there is."""
         self.node, self.keys = node, node.keys
@@ -70,7 +73,8 @@ class EdgeLoop:
         self.timing, self.has_cloud, self.cloud_mode = timing, has_cloud, cloud_mode
         self.hosted = set(range(agent_ids.start, agent_ids.stop))
         # d2d only where there is a hidden state to hear and a UL to put it in.
-        self.d_h = core.hidden_dim(controller)
+        self.ul_content, self.sender_hidden = ul_content, bool(sender_hidden)
+        self.d_h = core.d2d_width(ul_content, core.hidden_dim(controller))
         self.d2d = has_cloud and self.d_h > 0
         parts = parts if parts is not None else [range(0, agent_ids.stop)]
         self.n_edges = len(parts)
@@ -129,9 +133,12 @@ class EdgeLoop:
         obs = msg["obs"]
         c0 = time.perf_counter()
         local = self.controller.act(obs)
-        hidden = core.d2d_hidden(self.controller, obs) if self.d2d else None
-        st = _Step(t, t0, obs, local, time.perf_counter() - c0, hidden)
-        if hidden is not None:
+        hidden = core.d2d_hidden(self.controller, obs) if self.has_cloud else None
+        intents = core.local_intents(self.seed, obs, local, self.controller.sample) \
+            if self.has_cloud and self.ul_content == "intents" else None
+        st = _Step(t, t0, obs, local, time.perf_counter() - c0, core.d2d_payload(self.ul_content, hidden, intents),
+                   hidden, intents)
+        if st.hidden is not None:  # the d2d payload (h_t under paper, intents under intents)
             self._send_d2d(st)
             st.heard = {src: (ids, h) for src, ids, h in self.inbox.take_all(Kind.D2D, t)}
         if not self.has_cloud:
@@ -222,7 +229,8 @@ class EdgeLoop:
                 self.stats["d2d_wait_s"].append((time.time_ns() - st.granted_ns) / 1e9)
                 if missing:
                     self.d2d_unheard = (st.t, st.sources - set(st.heard))
-        pk = core.ul_packets(st.obs, st.granted, st.hidden, self.grid.width, heard)
+        pk = core.ul_packets(st.obs, st.granted, st.ul_hidden, self.grid.width, heard, self.ul_content, st.intents,
+                             self.sender_hidden)
         self.node.publish(self.keys.ulb(self.edge_index), Kind.ULB, t=st.t, edge=self.edge_index, packets=pk,
                           sent_ns=time.time_ns())
         self.stats["ul_sent"] += len(pk)
@@ -324,13 +332,14 @@ _NO_IDS = np.zeros(0, np.int64)
 
 def run_edge(node: Node, edge_index: int, agent_ids: range, controller, grid: Grid, seed: int,
              timing: StepTiming, has_cloud: bool, cloud_mode: str = "override", steps: int | None = None,
-             parts: list[range] | None = None) -> dict:
+             parts: list[range] | None = None, ul_content: str = "paper", sender_hidden: bool = False) -> dict:
     # The controller keeps its agents' current fields; the cache only spares repeated BFS, so a
     # small budget keeps the on-board footprint flat over a long run. A (re)started edge resets
     # its controller: recurrent states start again from zeros.
     controller.reset(grid, np.arange(agent_ids.start, agent_ids.stop),
                      FieldCache(grid, max_bytes=2 * 2**20), seed)
-    loop = EdgeLoop(node, edge_index, agent_ids, controller, grid, seed, timing, has_cloud, cloud_mode, parts)
+    loop = EdgeLoop(node, edge_index, agent_ids, controller, grid, seed, timing, has_cloud, cloud_mode, parts,
+                    ul_content, sender_hidden)
     keys = node.keys
     # (d2d publishers are declared on first use: an edge talks only to the edges near its robots.)
     node.declare(keys.intent(edge_index), *((keys.ulb(edge_index),) if has_cloud else ()))

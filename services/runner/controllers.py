@@ -88,6 +88,12 @@ class ControllerSpec:
         return edge_ref(self.edge)
 
     @property
+    def reads_sender_hidden(self) -> bool:
+        """Under ``ul_content="intents"`` the UL carries the sender's own h_t only for a cloud
+        class that reads it (its ``reads_sender_hidden``)."""
+        return self.cloud is not None and bool(getattr(self.cloud_class(), "reads_sender_hidden", False))
+
+    @property
     def allocates_dl(self) -> bool:
         """The cloud side ranks the DL candidates itself (the channel then defers its DL grant)."""
         return self.cloud is not None and bool(getattr(self.cloud_class(), "allocates", False))

@@ -81,7 +81,11 @@ def run_channel_role(config_path: str, endpoint: str, run_id: str, bus_config: s
     cfg, node, session, timing = _connect(config_path, endpoint, run_id, "channel", bus_config)
     grid = resolve_map(cfg.map, cfg.maps_dir)
     spec = CONTROLLERS[cfg.controller]
-    hidden_dim = hidden_dim_of(CONTROLLERS[cfg.edge_controller].make_edge())  # what the edges upload
+    from edge_agent.core import ul_hidden_dim
+
+    # what the edges upload per row under the run's UL content (the scheduling size)
+    hidden_dim = ul_hidden_dim(cfg.ul_content, hidden_dim_of(CONTROLLERS[cfg.edge_controller].make_edge()),
+                               spec.reads_sender_hidden)
     stats = {}
     try:
         stats = run_channel(node, cfg, grid, timing, spec.cloud is not None, hidden_dim, spec.allocates_dl)

@@ -71,6 +71,10 @@ def edge_argv(cfg, config_path: str, endpoint: str, run_id: str, edge_index: int
             "--tpkt", str(timing.tpkt), "--air-s", str(timing.air_s)]
     if timing.lockstep:
         argv.append("--lockstep")
+    if cfg.ul_content != "paper":
+        argv += ["--ul-content", cfg.ul_content]
+        if CONTROLLERS[cfg.controller].reads_sender_hidden:
+            argv.append("--sender-hidden")
     if bus_config:
         argv += ["--bus-config", bus_config]
     return argv
