@@ -73,6 +73,10 @@ def edge_argv(cfg, config_path: str, endpoint: str, run_id: str, edge_index: int
         argv.append("--lockstep")
     if timing.dilation is not None:
         argv += ["--time-dilation", repr(timing.dilation)]
+    if cfg.ul_content != "paper":
+        argv += ["--ul-content", cfg.ul_content]
+        if CONTROLLERS[cfg.controller].reads_sender_hidden:
+            argv.append("--sender-hidden")
     if bus_config:
         argv += ["--bus-config", bus_config]
     return argv
