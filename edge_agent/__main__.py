@@ -38,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     from services.bus.keys import Keys, edge_partition, parse_agent_range
     from services.bus.node import Node
+    from services.bus.lifeline import follow_launcher
     from services.bus.session import BusConfig, open_session
     from services.bus.timing import StepTiming
     from services.mapf.maps import resolve_map
@@ -60,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"edge: error: {e}", file=sys.stderr)
         return 2
     timing = StepTiming(tpkt=args.tpkt, lockstep=args.lockstep, air_s=args.air_s, dilation=args.time_dilation)
+    follow_launcher()  # a killed launcher leaves no edge behind (services/bus/lifeline.py)
     session = open_session(BusConfig(mode="client", connect=[args.endpoint], config_file=args.bus_config))
     node = Node(session, Keys(args.run_id), "edge")
 

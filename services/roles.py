@@ -14,10 +14,13 @@ from pathlib import Path
 def _connect(config_path: str, endpoint: str, run_id: str, role: str, bus_config: str | None):
     """(config, node, session, timing) of one role process; SIGTERM then ends it cleanly."""
     from services.bus.keys import Keys
+    from services.bus.lifeline import follow_launcher
     from services.bus.node import Node
     from services.bus.session import BusConfig, open_session
     from services.runner.config import RunConfig
     from services.runner.service import timing_for
+
+    follow_launcher()
 
     try:
         cfg = RunConfig.from_dict(json.loads(Path(config_path).read_text())).validate()

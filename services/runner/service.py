@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from services.bus import schemas
+from services.bus import lifeline, schemas
 from services.bus.keys import Keys, edge_partition
 from services.bus.node import Node
 from services.bus.session import open_router
@@ -139,6 +139,8 @@ class ServiceRun:
         one_thread_env(env)  # dozens of processes share the host's cores (services/runner/threads.py)
         if not env.get("ZENOH_RUNTIME", "x").strip():
             env.pop("ZENOH_RUNTIME")
+        if self._wrap is None:  # a child on this host ends with this launcher (services/bus/lifeline.py)
+            env[lifeline.ENV] = str(os.getpid())
         self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
                                             start_new_session=True)
         log.close()
