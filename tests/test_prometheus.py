@@ -62,14 +62,20 @@ def test_prometheus_scrape_equals_the_run_summary(tmp_path):
     base = f"http://127.0.0.1:{prom_port}"
     garbage = 3
 
+    held: list[int] = []
+    sent: list[int] = []
+
     def faults(launch, t):  # a few undecodable messages for the world: bad messages counted exactly
-        if t == 5:
+        if t >= 5 and not sent:
+            sent.append(t)
             s = client(launch.endpoint)
             for _ in range(garbage):
                 s.put(launch.keys.intent(0), b"\x00garbage\xff")
             s.close()
-        if t == 100:  # mid-run, hold the launcher until Prometheus has scraped every process's memory once
-            # (a lockstep run of 300 steps can end within a few scrape intervals on an idle machine)
+        if t >= 100 and not held:  # mid-run, hold the launcher until Prometheus has scraped every process's
+            # memory once (a lockstep run of 300 steps can end within a few scrape intervals on an idle
+            # machine; and the launcher calls this with the newest step it drained, so t may skip 100)
+            held.append(t)
             sel = f'{{run_id="{launch.run_id}"}}'
             until = time.monotonic() + 20
             while len(_query(base, f"cdc_process_resident_memory_bytes{sel}")) < 6 and time.monotonic() < until:

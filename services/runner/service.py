@@ -315,10 +315,11 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
                 break
             t = _drain(launch, finals, on_step, bar, recorder, timeout=0.1)
             if t is not None and t > last_t:
-                last_t = t
                 runnable.append(runnable_now())
-                if faults is not None:
-                    faults(launch, t)
+                if faults is not None:  # once for every step, also those drained together with a later one
+                    for done in range(last_t + 1, t + 1):
+                        faults(launch, done)
+                last_t = t
             exited = child_failure(launch)  # a child that failed (a broken plugin): stop now, with its line
             if exited and "world" not in finals:
                 raise ServiceError(exited)
