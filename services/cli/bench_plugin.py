@@ -25,9 +25,9 @@ def cmd_bench_plugin(args) -> int:
 
 def add_bench_plugin(bsub) -> None:
     p = bsub.add_parser("plugin", help="a controller registered as a plugin against the same built-in (same run, ratio)")
-    p.add_argument("--repeats", type=int, default=9, help="episodes per side, alternating; medians compared")
+    p.add_argument("--repeats", type=int, default=31, help="episodes per side, alternating; medians compared")
     p.add_argument("--map", default="gen:random:32x32:0.2:seed=1")
-    p.add_argument("--agents", type=int, default=64)
+    p.add_argument("--agents", type=int, default=256)
     p.add_argument("--steps", type=int, default=256)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
