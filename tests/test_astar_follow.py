@@ -63,7 +63,8 @@ def test_weighted_field_with_unit_costs_is_bfs():
     for goal in grid.free_cells[::97]:
         bfs = FieldCache(grid).field(goal).astype(np.float64)
         bfs[bfs >= 2**30] = np.inf
-        np.testing.assert_array_equal(weighted_field(grid, unit, int(goal)), bfs)
+        # sums of unit costs are whole numbers; a tolerance anyway, as for every float compared here
+        np.testing.assert_allclose(weighted_field(grid, unit, int(goal)), bfs, rtol=0, atol=1e-9)
 
 
 def test_shortest_path_when_no_costs_apply():

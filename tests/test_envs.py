@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
-pytest.importorskip("pettingzoo")
+import pettingzoo  # noqa: E402,F401  (make setup installs it: a missing reference is an error, never a skip)
 
 from services.envs.core import EpisodeCore, obs_layout
 from services.envs.pettingzoo_env import CdcParallelEnv

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("torch")
-pytest.importorskip("pettingzoo")
+import torch  # noqa: E402,F401  (make setup installs it)
+import pettingzoo  # noqa: E402,F401  (make setup installs it: a missing reference is an error, never a skip)
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "train_ppo.py"
 
