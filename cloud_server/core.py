@@ -57,7 +57,8 @@ class Belief:
 
 def dl_packets(t: int, controller: CloudController, view: CloudView, peers_of: dict[int, np.ndarray]) -> dict[int, bytes]:
     """Plan and encode one DL packet per answered agent: its own logits first, then those of the
-    peers it reported in its FOV (the paper's DL bundle, ``b0 + b1 |FOV|``)."""
+    peers it reported in its FOV (the paper's DL bundle, ``b0 + b1 |FOV|``); a controller with
+    ``dl_peers = False`` sends the receiver's own row only."""
     answer = np.flatnonzero(view.answer)
     if len(answer) == 0:
         return {}
@@ -68,8 +69,10 @@ def dl_packets(t: int, controller: CloudController, view: CloudView, peers_of: d
     # An override travels as actions (8 bit per agent), a residual as quantized logits.
     actions = np.argmax(logits, axis=1) if controller.mode == "override" else None
     out = {}
+    none = np.zeros(0, np.int64)
+    bundle = getattr(controller, "dl_peers", True)
     for a in answer:
-        ids = np.concatenate([[a], peers_of.get(int(a), np.zeros(0, np.int64))]).astype(np.int64)
+        ids = np.concatenate([[a], peers_of.get(int(a), none) if bundle else none]).astype(np.int64)
         if actions is not None:
             out[int(a)] = packets.encode_dl(t, int(a), ids, actions=actions[ids])
         else:

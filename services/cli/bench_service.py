@@ -10,12 +10,12 @@ def bench_service(args) -> int:
     from services.experiments.service_bench import check_counts, soak
     from services.runner.config import RunConfig
 
-    check_counts(args.ref_rounds, args.floor_steps, args.compare_steps)
+    check_counts(args.ref_rounds, args.floor_steps, args.compare_steps, args.batch_seeds)
     cfg = RunConfig(mode="service", map=args.map, agents=args.agents, steps=args.steps, seed=args.seed,
                     controller=args.controller, edge_processes=args.edge_processes, tpkt=args.tpkt,
                     maps_dir=args.maps_dir, time_dilation=args.time_dilation).validate()
     row = soak(cfg, args.ref_rounds, args.floor_steps, args.floor_bus, args.compare_controller, args.compare_steps,
-               batch_ul=args.batch_ul)
+               batch_ul=args.batch_ul, batch_seeds=args.batch_seeds)
     if args.json:
         print(json.dumps(row))
     else:
@@ -48,5 +48,8 @@ def add_bench_service(bsub) -> None:
                    help="emulated clock K x slower than wall time, compute charged as CPU time (docs/scale.md)")
     p.add_argument("--batch-ul", action=argparse.BooleanOptionalAction, default=True,
                    help="also run batch mode at the same settings: UL attempts per step side by side")
+    p.add_argument("--batch-seeds", type=int, default=0,
+                   help="also run batch mode over this many seeds (from --seed): its TNCT mean and 95 %% "
+                        "interval, and whether the soak's TNCT lies inside (0: skip)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=bench_service)

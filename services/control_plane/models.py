@@ -96,7 +96,9 @@ _CONSTRAINTS: dict[str, tuple[Any, dict]] = {
     "channel": (Literal["fbl", "ideal"], {}),
     "radio": (dict[RadioKey, RadioValue], dict(max_length=64, description="radio parameter overrides by RadioConfig field name "
                                                              "(docs/radio.md), e.g. {\"f0_ghz\": 3.5, \"ap\": [16, 16]}")),
-    "ul_content": (Literal["paper", "intents", "positions"], dict(description="what a UL carries (docs/radio.md)")),
+    "ul_content": (Optional[Literal["paper", "intents", "positions"]],
+                   dict(description="what a UL carries (docs/radio.md); null: the controller's default "
+                                    "(intents for hybrid-plan, paper for every other)")),
     "tau_ms": (float, dict(gt=0.0, le=60_000.0, allow_inf_nan=False)),
     "tpkt": (float, dict(gt=0.0, le=60.0, allow_inf_nan=False)),
     "lockstep": (bool, {}),

@@ -93,22 +93,24 @@ def _bare_round(cfg, rounds: int, row: dict) -> None:
                 row[k]["over_bare_round_p50"] = round(row[k]["overhead_ms"]["p50"] / ref["p50"], 2)
 
 
-def check_counts(ref_rounds: int, floor_steps: int, compare_steps: int) -> None:
+def check_counts(ref_rounds: int, floor_steps: int, compare_steps: int, batch_seeds: int = 0) -> None:
     from services.runner.config import ConfigError
 
     for flag, value in (("--floor-steps", floor_steps), ("--ref-rounds", ref_rounds),
-                        ("--compare-steps", compare_steps)):
+                        ("--compare-steps", compare_steps), ("--batch-seeds", batch_seeds)):
         if value < 0:
             raise ConfigError(f"{flag}: must be a non-negative integer, got {value}")
 
 
 def soak(cfg, ref_rounds: int = 200, floor_steps: int = 200, floor_bus: bool = True,
-         compare_controller: str | None = None, compare_steps: int = 200, batch_ul: bool = False) -> dict:
+         compare_controller: str | None = None, compare_steps: int = 200, batch_ul: bool = False,
+         batch_seeds: int = 0) -> dict:
     """The soak of ``cfg`` (a service-mode RunConfig) and its references: one row (``batch_ul``:
-    batch mode at the same settings too, its UL attempts per step beside the soak's)."""
+    batch mode at the same settings too, its UL attempts per step beside the soak's;
+    ``batch_seeds``: batch mode's TNCT interval over that many seeds, the soak's TNCT against it)."""
     from services.runner.service import run_service
 
-    check_counts(ref_rounds, floor_steps, compare_steps)
+    check_counts(ref_rounds, floor_steps, compare_steps, batch_seeds)
     rss: dict[str, list[float]] = {}
     s = run_service(cfg, faults=_rss_sampler(cfg.steps, rss))
     row = _soak_row(cfg, s, rss)
@@ -116,6 +118,10 @@ def soak(cfg, ref_rounds: int = 200, floor_steps: int = 200, floor_bus: bool = T
         from services.runner.ul_compare import ul_beside_batch
 
         row["ul_attempts_per_step"] = ul_beside_batch(cfg, s)
+    if batch_seeds:
+        from services.runner.ul_compare import batch_interval
+
+        row["batch_tnct_interval"] = batch_interval(cfg, s, batch_seeds)
     if compare_controller:
         # Another controller's edge cost, same machine and run (e.g. local-gru beside local-astar).
         cmp_cfg = dataclasses.replace(cfg, controller=compare_controller, steps=compare_steps).validate()

@@ -40,8 +40,9 @@ class RunConfig:
     radio: dict[str, Any] = field(default_factory=dict)  # RadioConfig overrides by field name
     # What a UL carries: "paper" (sender + FOV peers' positions and int8 hidden states; the default,
     # paper-literal), "intents" (positions and pre-sampled 3-bit local intents, the sender's own
-    # hidden state only for a cloud controller that reads it), "positions" (positions only).
-    ul_content: str = "paper"
+    # hidden state only for a cloud controller that reads it), "positions" (positions only);
+    # None: the controller's own default (``intents`` for hybrid-plan, ``paper`` for every other).
+    ul_content: str | None = None
     # Cloud controller knobs.
     tau_ms: float = 20.0  # ODrM* wall-clock budget per step
     # Service mode.
@@ -96,10 +97,16 @@ class RunConfig:
         unknown = sorted(set(self.radio) - set(RadioConfig.__dataclass_fields__))
         if unknown:
             raise ConfigError(f"radio.{unknown[0]}: unknown radio parameter")
+        shipped = CONTROLLERS[self.controller].radio_defaults
+        if shipped:  # the controller's own radio defaults (hybrid-plan: a binding DL budget), under the run's
+            self.radio = {**shipped, **self.radio}
         if self.radio.get("blocklength") == "tpkt" and "t_pkt_s" not in self.radio:
             # the paper-literal n = eta * B_RB * T_pkt counts this run's control step
             self.radio = {**self.radio, "t_pkt_s": float(self.tpkt)}
         from services.radio.messages import UL_CONTENTS
+
+        if self.ul_content is None and self.controller in CONTROLLERS:
+            self.ul_content = CONTROLLERS[self.controller].default_ul_content
 
         if self.ul_content not in UL_CONTENTS:
             raise ConfigError(f"ul_content: must be one of {', '.join(UL_CONTENTS)}, got {self.ul_content!r}")

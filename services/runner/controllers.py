@@ -34,7 +34,7 @@ silently absent controller.
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Callable
 
 import numpy as np
@@ -60,6 +60,11 @@ class ControllerSpec:
     edge: type  # the on-board controller class
     cloud: Callable[[], type] | None = None  # imports and returns the cloud class; None: no communication
     summary: str = ""
+    # What a UL carries when the run does not say (RunConfig.ul_content None), and the radio
+    # parameters the controller ships with (under the run's own ``radio``). Data in the table, not
+    # read from the cloud class: validating a config never imports a cloud module (torch, numba).
+    default_ul_content: str = "paper"
+    radio_defaults: Mapping = field(default_factory=dict)
 
     def make_edge(self):
         return self.edge()
@@ -127,6 +132,18 @@ def _hybrid() -> type:
     return Hybrid
 
 
+def _hybrid_plan() -> type:
+    from cloud_server.hybrid_plan import HybridPlan
+
+    return HybridPlan
+
+
+def _hybrid_plan_snr() -> type:
+    from cloud_server.hybrid_plan import HybridPlanSnr
+
+    return HybridPlanSnr
+
+
 def _hybrid_snr() -> type:
     from cloud_server.hybrid import HybridSnr
 
@@ -165,6 +182,14 @@ _ALL = [
                    "hybrid with the DL granted by SNR rank instead of the event-aware score (same checkpoint)"),
     ControllerSpec("hybrid-noeem", LocalGru, _hybrid_noeem,
                    "ablation: the cloud residual without the event estimator and the belief (own checkpoint)"),
+    # hybrid-plan ships with intent ULs and a DL budget that binds: C_DL = min(K_o, round(dl_share N)).
+    ControllerSpec("hybrid-plan", LocalGru, _hybrid_plan,
+                   "local-gru on board; the cloud plans on its belief (PIBT, intents as moving obstacles) and "
+                   "overrides the top C_DL disagreeing agents (intent ULs, binding DL budget)",
+                   default_ul_content="intents", radio_defaults={"dl_budget": "binding"}),
+    ControllerSpec("hybrid-plan-snr", LocalGru, _hybrid_plan_snr,
+                   "hybrid-plan with the DL granted by SNR rank instead of the disagreement score",
+                   default_ul_content="intents", radio_defaults={"dl_budget": "binding"}),
 ]
 
 

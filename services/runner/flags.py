@@ -33,7 +33,8 @@ def add_run_flags(p: argparse.ArgumentParser, mode_default: str = "batch") -> No
     p.add_argument("--radio", action="append", default=[], metavar="FIELD=VALUE",
                    help="radio parameter override, e.g. --radio f0_ghz=3.5 (repeatable; see docs/radio.md)")
     p.add_argument("--ul-content", default=d.ul_content, metavar="paper|intents|positions",
-                   help="what a UL carries: peers' hidden states (paper), 3-bit intents, or positions only")
+                   help="what a UL carries: peers' hidden states (paper), 3-bit intents, or positions only "
+                        "(default: the controller's own, intents for hybrid-plan, paper for every other)")
     p.add_argument("--tau-ms", type=float, default=d.tau_ms, help="cloud planner wall-clock budget per step")
     p.add_argument("--tpkt", type=float, default=d.tpkt, help="service mode: control-step duration (s)")
     p.add_argument("--lockstep", action="store_true", help="service mode: no deadlines; reproduces batch mode")

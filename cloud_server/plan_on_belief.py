@@ -1,0 +1,152 @@
+"""``hybrid-plan``'s step: plan on the belief, send a DL only where the plan disagrees with the intent.
+
+A pure function of what reached the cloud (:class:`~services.mapf.controller.CloudView` under
+``ul_content="intents"``), the distance rows and the radio model; ``batch`` and ``service`` mode
+call the same :func:`plan_on_belief`. The step, as it reads::
+
+    expected[i] = the cell i moves to if no DL reaches it:
+                  its reported pre-sampled intent, else the shortest-path prediction      (1)
+    C = the DL candidates: agents the cloud may answer whose intent arrived
+    q = PIBT over C at their believed cells, every other known agent a moving
+        obstacle at expected[.]                                                         (2)
+    score[i] = p_DL[i] * (1 + risk[i] + |d_i(expected[i]) - d_i(q[i])|)  where q[i] != expected[i]
+               0 elsewhere (a DL equal to the intent changes nothing)                   (3)
+    D = the top C_DL candidates by score (the channel's own grant rule)                 (4)
+    q = PIBT over D only, everyone else (C \\ D included) at expected[.]                (5)
+    mask: drop the DL of i in D when q[i] is a cell another agent's expected move or a
+          higher-priority planned move claims, or a swap with one                       (6)
+
+Why each part:
+
+(1) An edge without a DL executes exactly its pre-sampled intent (same keyed uniforms,
+    ``edge_agent.core.local_intents``), so for a reported agent ``expected`` is not a guess. An
+    agent whose intent did not arrive (stale, or never heard this step) is predicted with the
+    shortest-path rule, a stand-in for the mirror's most probable move that costs no network.
+(2)/(5) Two passes: which agents get a DL is known only after the plan (scores), and an agent
+    that gets none does its intent, which the first pass may have planned around differently.
+    The second pass plans the DL set alone against everyone's known next cells.
+(3) ``risk``: the rule-based event estimate, 1 when the agent's intent is in a vertex or swap
+    conflict with another agent's expected move (the events the env resolves by blocking), else
+    0. ``p_DL``: the cloud's predicted DL success at the believed cell (``PerMap``, link "dl").
+(4) The C_DL DL RBs bind (``radio.dl_budget``): the cloud hands the channel these scores and the
+    channel grants the top C_DL (``allocates``); the cloud ranks with the same rule
+    (``services.radio.grant.grant``), so D is what the channel will grant.
+(6) PIBT never plans two planned agents into one cell or a swap, and reserves fixed agents'
+    cells first; but an agent with no candidate left stays, possibly in a claimed cell. Such a
+    DL is not sent (the agent does its intent), so a DL never directs an agent into a claim.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.mapf.conflicts import believed_unique, shortest_moves
+from services.mapf.controller import CloudView
+from services.mapf.pibt import Pibt
+from services.radio.grant import grant
+
+RISK_WEIGHT = 1.0
+
+
+@dataclass
+class BeliefPlan:
+    """One step's result. Arrays are (N,)."""
+
+    actions: np.ndarray  # int64: the DL action per agent (the intent where no DL is meant)
+    send: np.ndarray  # bool: a DL is meant for the agent (in D, not masked)
+    scores: np.ndarray  # float64: the DL score handed to the channel (0: no DL meant)
+    expected: np.ndarray  # int64: the cell each known agent moves to without a DL (-1 unknown)
+    candidates: np.ndarray  # bool: C
+    masked: np.ndarray  # bool: in D, dropped by the action mask (6)
+
+
+def expected_next(pibt: Pibt, pos: np.ndarray, known: np.ndarray, intents: np.ndarray) -> np.ndarray:
+    """(1): the next cell of every known agent when no DL reaches it (-1 for unknown agents)."""
+    nbr = pibt.nbr
+    out = np.full(len(pos), -1, np.int64)
+    has = known & (intents >= 0)
+    idx = np.flatnonzero(has)
+    if len(idx):
+        c = nbr[pos[idx], intents[idx]]
+        out[idx] = np.where(c >= 0, c, pos[idx])  # an illegal intent is a stay (select masks it anyway)
+    rest = np.flatnonzero(known & ~has)
+    if len(rest):
+        occupied = np.zeros(nbr.shape[0], bool)
+        occupied[pos[known]] = True
+        out[rest] = nbr[pos[rest], shortest_moves(nbr, pibt.dist[rest], pos[rest], occupied)]
+    return out
+
+
+def claim_conflicts(pos: np.ndarray, nxt: np.ndarray, agents: np.ndarray, claims: np.ndarray,
+                    size: int) -> np.ndarray:
+    """(len(agents),) bool: agent ``agents[k]`` moving to ``nxt[agents[k]]`` collides with another
+    agent's next cell in ``claims`` (N,) (-1: no claim): the same cell, or a swap of cells.
+    ``size``: the number of cells."""
+    count = np.zeros(size, np.int64)
+    has = claims >= 0
+    np.add.at(count, claims[has], 1)
+    own = nxt[agents]
+    same = count[own] - (claims[agents] == own)  # claims of others on my next cell
+    at = np.full(size, -1, np.int64)
+    at[pos[pos >= 0]] = np.flatnonzero(pos >= 0)
+    j = at[own]  # who stands on my next cell now
+    swap = (j >= 0) & (j != agents) & (claims[np.maximum(j, 0)] == pos[agents]) & (own != pos[agents])
+    return (same > 0) | swap
+
+
+def plan_on_belief(pibt: Pibt, view: CloudView, c_dl: int, p_dl: np.ndarray,
+                   risk_weight: float = RISK_WEIGHT) -> BeliefPlan:
+    """The step of the module doc. ``pibt``: the cloud's PIBT core (its distance rows, priorities
+    and seeded tie-breaks); ``c_dl``: the DL budget C_DL; ``p_dl`` (N,) predicted DL success."""
+    n = len(view.positions)
+    pos = np.asarray(view.positions, np.int64)
+    goals = np.asarray(view.goals, np.int64)
+    t = int(view.t)
+    intents = np.full(n, -1, np.int64) if view.intents is None else np.asarray(view.intents, np.int64)
+    known = believed_unique(pos, view.last_seen)
+    pos = np.where(known, pos, -1)
+    pibt.refresh(goals, t)
+    size = pibt.nbr.shape[0]
+    expected = expected_next(pibt, pos, known, intents)
+    cand = np.asarray(view.answer, bool) & known & (intents >= 0)
+    actions = np.where(cand, np.maximum(intents, 0), 0).astype(np.int64)
+    empty = np.zeros(n, bool)
+    if not cand.any():
+        return BeliefPlan(actions, empty, np.zeros(n), expected, cand, empty.copy())
+
+    # (2) every candidate planned, everyone else fixed at its expected cell
+    q = pibt.step(pos, goals, cand, np.where(known & ~cand, expected, -1), t).copy()
+    ci = np.flatnonzero(cand)
+    rows = np.arange(n)
+    # (3) the score: disagreement x (1 + risk + distance change) x p_DL
+    disagree = np.zeros(n, bool)
+    disagree[ci] = q[ci] != expected[ci]
+    risk = np.zeros(n)
+    risk[ci] = claim_conflicts(pos, expected, ci, np.where(known, expected, -1), size)
+    gain = np.abs(pibt.dist[rows[ci], expected[ci]].astype(np.float64) - pibt.dist[rows[ci], q[ci]])
+    w = np.zeros(n)
+    w[ci] = np.where(disagree[ci], (1.0 + risk_weight * risk[ci] + gain) * np.asarray(p_dl, np.float64)[ci], 0.0)
+    # (4) D: the channel's grant rule on these scores, 1 RB per DL
+    dset = grant(w, cand, np.ones(n, np.int64), int(c_dl), int(c_dl), positive_only=True).granted
+    if not dset.any():
+        return BeliefPlan(actions, empty, np.zeros(n), expected, cand, empty.copy())
+    # (5) D alone against everyone's expected move
+    fixed = np.where(known & ~dset, expected, -1)
+    q = pibt.step(pos, goals, dset, fixed, t)
+    di = np.flatnonzero(dset)
+    # (6) the action mask: claims of the fixed agents, and of the higher-priority agents of D
+    masked = np.zeros(n, bool)
+    claims = fixed.copy()
+    claims[di] = q[di]
+    if claim_conflicts(pos, q, di, claims, size).any():  # rare (a PIBT stay in a claimed cell): in priority order
+        claims = fixed.copy()
+        for i in pibt.order(di, t, pos).tolist():  # at most C_DL agents
+            masked[i] = bool(claim_conflicts(pos, q, np.array([i]), claims, size)[0])
+            claims[i] = expected[i] if masked[i] else q[i]  # a masked agent does its intent
+    send = dset & ~masked & (q != expected)
+    hit = pibt.nbr[pos[di]] == q[di][:, None]
+    planned_action = np.argmax(hit, axis=1)
+    actions[di] = np.where(send[di], planned_action, actions[di])
+    scores = np.where(send, w, 0.0)
+    return BeliefPlan(actions, send, scores, expected, cand, masked)
