@@ -243,6 +243,15 @@ def _verdict(ok: int, total: int, needed: int, missing: int) -> str:
     return f"undecided ({missing} cells not run)"
 
 
+def _odrm_budget(js) -> dict | None:
+    """odrm-astar's plan-budget fields as its cells resolve them (the wall-clock ``tau_ms`` and any
+    expansion-budget field a RunConfig has), None when no odrm-astar cell is in the grid."""
+    cell = next((j["cell"] for j in js if j["variant"] == "odrm-astar"), None)
+    if cell is None:
+        return None
+    return {k: v for k, v in resolved(cell).items() if k == "tau_ms" or "odrm" in k or "expan" in k}
+
+
 def report(js: list[dict], results: dict, maps, agents, rchs, seeds) -> dict:
     """Per cell the means and the paired differences, the map × N lines over r_ch, the allocator
     pairs, hybrid-plan's cloud time at N = 256, r_ch = 1, the must-reach verdicts over the cells
@@ -251,9 +260,7 @@ def report(js: list[dict], results: dict, maps, agents, rchs, seeds) -> dict:
     seeds = list(seeds)
     out = {"steps": js[0]["cell"]["steps"] if js else None, "channel": "fbl", "seeds": seeds,
            "radio": {"cloud variants": BINDING, "pibt-full-dl": VARIANTS["pibt-full-dl"]["radio"]},
-           "odrm": next((dict((k, v) for k, v in j["cell"].items() if k not in VARIANTS["odrm-astar"] and k not in
-                               ("map", "agents", "seed", "rch", "steps")) for j in js
-                         if j["variant"] == "odrm-astar"), None),
+           "odrm": _odrm_budget(js),
            "grid": [], "lines": [], "allocator": [], "timing": {}, "verdicts": {}, "missing": t.missing()}
     for m in maps:
         for n in agents:
@@ -355,7 +362,7 @@ def tables(out: dict) -> str:
     L = [f"TNCT, {out.get('steps')} steps, FBL channel, stochastic kernel, seeds {out['seeds'][0]}–{out['seeds'][-1]} "
          f"({len(out['seeds'])}); mean ± 95 % t-interval; paired = hybrid-plan − other (mean ± 95 %, seeds hybrid-plan "
          "won). Every cloud variant under dl_budget binding (C_DL = min(K_o, round(0.25 N))); pibt-full-dl: pibt under "
-         f"dl_budget k_o (C_DL = K_o). odrm-astar budget: {odrm if odrm else 'tau_ms 20 (wall clock, the default)'}.",
+         f"dl_budget k_o (C_DL = K_o)." + (f" odrm-astar's plan budget (its RunConfig fields): {odrm}." if odrm else ""),
          "",
          "| map | N | r_ch | hybrid-plan | local-gru | hp − local-gru | hp − pibt | hp − pibt+local-gru | hp − odrm-astar "
          "| hp − pibt-full-dl |",
@@ -363,11 +370,12 @@ def tables(out: dict) -> str:
     L += [f"| {r['map']} | {r['agents']} | {r['rch']:g} | {_fmt(r.get('hybrid-plan'))} | {_fmt(r.get('local-gru'))} | "
           f"{_fmt_p(r.get('vs_local-gru'))} | {_fmt_p(r.get('vs_pibt'))} | {_fmt_p(r.get('vs_pibt+local-gru'))} | "
           f"{_fmt_p(r.get('vs_odrm-astar'))} | {_fmt_p(r.get('vs_pibt-full-dl'))} |" for r in out["grid"]]
-    L += ["", "Baselines' TNCT (mean ± 95 %)", "| map | N | r_ch | pibt | pibt+local-gru | odrm-astar | pibt-full-dl |",
-          "|---|---|---|---|---|---|---|"]
+    base = [r for r in out["grid"] if r["rch"] > 0 and any(k in r for k in (*BASELINES, "pibt-full-dl"))]
+    if base:
+        L += ["", "Baselines' TNCT (mean ± 95 %)", "| map | N | r_ch | pibt | pibt+local-gru | odrm-astar | pibt-full-dl |",
+              "|---|---|---|---|---|---|---|"]
     L += [f"| {r['map']} | {r['agents']} | {r['rch']:g} | {_fmt(r.get('pibt'))} | {_fmt(r.get('pibt+local-gru'))} | "
-          f"{_fmt(r.get('odrm-astar'))} | {_fmt(r.get('pibt-full-dl'))} |" for r in out["grid"] if r["rch"] > 0
-          and any(k in r for k in ("pibt", "pibt+local-gru", "odrm-astar", "pibt-full-dl"))]
+          f"{_fmt(r.get('odrm-astar'))} | {_fmt(r.get('pibt-full-dl'))} |" for r in base]
     if out["lines"]:
         L += ["", "hybrid-plan over r_ch (means at r_ch 0 / 0.25 / 0.5 / 0.75 / 1; rises: every step ≥ 0 and r_ch 1 "
               "significantly above r_ch 0)", "| map | N | means | gain 0→0.5 | gain 0.5→1 | rises | diminishing |",
