@@ -53,7 +53,8 @@ def cmd_bench_pibt(args: argparse.Namespace) -> int:
 
     try:
         res = bench_pibt(args.map, args.agents, args.seeds, args.steps, args.maps_dir, not args.no_reference,
-                         not args.no_odrm, args.tau_ms, progress=args.verbose, repeats=args.repeats)
+                         not args.no_odrm, args.tau_ms, progress=args.verbose, repeats=args.repeats,
+                         **_odrm_budget(args))
     except ReferenceMissing as e:
         print(f"cdc: error: {e}", file=sys.stderr)
         return 2
@@ -64,8 +65,30 @@ def cmd_bench_pibt(args: argparse.Namespace) -> int:
     return 0
 
 
+def _odrm_budget(args: argparse.Namespace) -> dict:
+    """odrm-astar's budget flags, checked (a one-line error naming the flag)."""
+    from cloud_server.odrm_astar import check_budget
+
+    try:
+        check_budget(args.odrm_budget, args.odrm_expansions)
+    except ValueError as e:
+        raise ValueError("--" + str(e).replace("_", "-", 1)) from None
+    if args.tau_ms <= 0:
+        raise ValueError(f"--tau-ms: must be positive, got {args.tau_ms}")
+    return dict(odrm_budget=args.odrm_budget, odrm_expansions=args.odrm_expansions)
+
+
+def _add_odrm_budget(p: argparse.ArgumentParser) -> None:
+    from cloud_server.odrm_astar import BUDGETS, DEFAULT_EXPANSIONS
+
+    p.add_argument("--odrm-budget", default="expansions", metavar="|".join(BUDGETS),
+                   help="odrm-astar's budget per step: --odrm-expansions (reproducible) or --tau-ms wall-clock")
+    p.add_argument("--odrm-expansions", type=int, default=DEFAULT_EXPANSIONS,
+                   help="odrm-astar's expansion budget per step (with --odrm-budget expansions)")
+
+
 def _print_odrm(res: dict) -> None:
-    print(f"bench odrm  steps {res['steps']}  tau {res['tau_ms']:g} ms  r_ch = 1, {res['link']}")
+    print(f"bench odrm  steps {res['steps']}  tau {res['budget']}  r_ch = 1, {res['link']}")
     if res["tnct"]:
         print(f"  {'map':18s} {'N':>4s} {'local-astar TNCT':>20s} {'odrm-astar TNCT':>20s} {'ran':>5s} {'t/o':>5s}  better")
         for r in res["tnct"]:
@@ -76,10 +99,10 @@ def _print_odrm(res: dict) -> None:
               " hit the budget)")
     if res["scaling"]:
         print(f"  per-step time of odrm-astar, N = {res['scaling'][0]['agents']} (|V|: agents ODrM* planned, mean):")
-        print(f"  {'map':18s} {'free':>6s} {'tau':>5s} {'r_ch':>5s} {'mean ms':>8s} {'p50':>7s} {'p90':>7s} {'p99':>7s} "
+        print(f"  {'map':18s} {'free':>6s} {'tau':>16s} {'r_ch':>5s} {'mean ms':>8s} {'p50':>7s} {'p90':>7s} {'p99':>7s} "
               f"{'|V|':>6s}")
         for r in res["scaling"]:
-            print(f"  {r['map']:18s} {r['cells']:6d} {r['tau_ms']:5g} {r['rch']:5.2f} {r['step_ms_mean']:8.2f} "
+            print(f"  {r['map']:18s} {r['cells']:6d} {r['budget']:>16s} {r['rch']:5.2f} {r['step_ms_mean']:8.2f} "
                   f"{r['step_ms_p50']:7.2f} {r['step_ms_p90']:7.2f} {r['step_ms_p99']:7.2f} {r['planned_mean']:6.1f}")
     if res.get("plot"):
         print(f"  plot {res['plot']}")
@@ -96,9 +119,11 @@ def cmd_bench_odrm(args: argparse.Namespace) -> int:
     taus = tuple(float(x) for x in args.scaling_tau_ms.split(",")) if args.scaling_tau_ms else (args.tau_ms,)
     if any(t <= 0 for t in taus):
         raise ValueError("--scaling-tau-ms: every budget must be positive")
+    budget = _odrm_budget(args)
     res = bench_odrm(maps, agents, args.seeds, args.steps, args.tau_ms, rchs, args.scaling_agents,
                      args.scaling_seeds, args.maps_dir, None if args.no_plot else args.plot, args.verbose,
-                     tnct=not args.no_tnct, scaling=not args.no_scaling, scaling_taus=taus)
+                     tnct=not args.no_tnct, scaling=not args.no_scaling,
+                     scaling_taus=taus if args.scaling_tau_ms else (), **budget)
     if args.json:
         print(json.dumps(res))
     else:
@@ -113,7 +138,9 @@ def add_bench_planners(bsub) -> None:
     p.add_argument("--agents", type=int, default=256)
     p.add_argument("--seeds", type=int, default=5, help="instances: seeds 0..S-1")
     p.add_argument("--steps", type=int, default=128)
-    p.add_argument("--tau-ms", type=float, default=20.0, help="odrm-astar budget for the TNCT comparison")
+    p.add_argument("--tau-ms", type=float, default=20.0,
+                   help="odrm-astar wall-clock budget for the TNCT comparison (with --odrm-budget wall)")
+    _add_odrm_budget(p)
     p.add_argument("--repeats", type=int, default=3,
                    help="timed repeats per instance; per-step minimum (rejects interference)")
     p.add_argument("--no-reference", action="store_true",
@@ -129,12 +156,14 @@ def add_bench_planners(bsub) -> None:
     q.add_argument("--agents", default="64,128", help="comma-separated N for the TNCT table")
     q.add_argument("--seeds", type=int, default=10)
     q.add_argument("--steps", type=int, default=128)
-    q.add_argument("--tau-ms", type=float, default=20.0)
+    q.add_argument("--tau-ms", type=float, default=20.0, help="odrm-astar wall-clock budget (with --odrm-budget wall)")
+    _add_odrm_budget(q)
     q.add_argument("--rch", default="0.25,0.5,0.75,1.0", help="comma-separated r_ch for the scaling figure")
     q.add_argument("--scaling-agents", type=int, default=128)
     q.add_argument("--scaling-seeds", type=int, default=2)
     q.add_argument("--scaling-tau-ms", default=None,
-                   help="comma-separated budgets for the scaling figure, one panel each (default: --tau-ms)")
+                   help="comma-separated wall-clock budgets for the scaling figure, one panel each "
+                        "(default: one panel under the TNCT table's budget)")
     q.add_argument("--plot", default="runs/bench/odrm_scaling.png", help="PNG of the runtime-scaling figure")
     q.add_argument("--no-plot", action="store_true")
     q.add_argument("--no-tnct", action="store_true", help="only the scaling figure")

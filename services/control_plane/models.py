@@ -98,6 +98,9 @@ _CONSTRAINTS: dict[str, tuple[Any, dict]] = {
                                                              "(docs/radio.md), e.g. {\"f0_ghz\": 3.5, \"ap\": [16, 16]}")),
     "ul_content": (Literal["paper", "intents", "positions"], dict(description="what a UL carries (docs/radio.md)")),
     "tau_ms": (float, dict(gt=0.0, le=60_000.0, allow_inf_nan=False)),
+    "odrm_budget": (Literal["expansions", "wall"], dict(description="odrm-astar's budget per step: odrm_expansions "
+                                                                    "ODrM* expansions, or tau_ms of wall-clock time")),
+    "odrm_expansions": (int, dict(ge=1, le=10**9, description="odrm-astar's expansion budget per step")),
     "tpkt": (float, dict(gt=0.0, le=60.0, allow_inf_nan=False)),
     "lockstep": (bool, {}),
     "edge_processes": (int, dict(ge=1, le=1024)),

@@ -148,21 +148,23 @@ def odrm_scaling(rows: list[dict], path: str) -> str:
     """``cdc bench odrm``'s figure: odrm-astar's per-step time against r_ch per map, one panel per budget."""
     plt = _pyplot()
 
-    taus = list(dict.fromkeys(r["tau_ms"] for r in rows))
-    fig, axes = plt.subplots(1, len(taus), figsize=(5.5 * len(taus), 3.9), dpi=130, squeeze=False)
-    for ax, tau in zip(axes[0], taus):
-        sub = [r for r in rows if r["tau_ms"] == tau]
+    budgets = list(dict.fromkeys(r["budget"] for r in rows))
+    fig, axes = plt.subplots(1, len(budgets), figsize=(5.5 * len(budgets), 3.9), dpi=130, squeeze=False)
+    for ax, budget in zip(axes[0], budgets):
+        sub = [r for r in rows if r["budget"] == budget]
+        tau = sub[0]["tau_ms"]  # None: an expansion budget (no wall-clock line to draw)
         for mp in dict.fromkeys(r["map"] for r in sub):
             rr = [r for r in sub if r["map"] == mp]
             x = [r["rch"] for r in rr]
             ax.plot(x, [r["step_ms_p50"] for r in rr], marker="o",
                     label=f"{mp} ({rr[0]['size']}, {rr[0]['cells']} free)")
             ax.fill_between(x, [r["step_ms_p10"] for r in rr], [r["step_ms_p90"] for r in rr], alpha=0.15)
-        ax.axhline(tau, color="k", ls="--", lw=0.8, label=f"budget tau = {tau:g} ms")
+        if tau is not None:
+            ax.axhline(tau, color="k", ls="--", lw=0.8, label=f"budget tau = {tau:g} ms")
         ax.set_xlabel("channel ratio r_ch")
         ax.set_ylabel("odrm-astar cloud time per step (ms)")
         n = sub[0]["agents"] if sub else 0
-        ax.set_title(f"ODrM*+A* per-step time, N = {n}, tau = {tau:g} ms (median, p10-p90)", fontsize=9)
+        ax.set_title(f"ODrM*+A* per-step time, N = {n}, tau = {budget} (median, p10-p90)", fontsize=9)
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     fig.tight_layout()

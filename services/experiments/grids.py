@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import json
 
+from cloud_server.odrm_astar import DEFAULT_EXPANSIONS
+
 # The paper's TNCT grid: maps, N and r_ch. The benches run on the four maps after the empty one.
 PAPER_MAPS = ("empty-48-48", "random-32-32-20", "random-64-64-20", "maze-32-32-4", "den312d")
 BENCH_MAPS = PAPER_MAPS[1:]
@@ -114,7 +116,10 @@ HYBRID_PARTS = ("grid", "ablation", "allocator", "timing")
 HYBRID_AGENTS = PAPER_AGENTS[1:]
 GATE_RCH = tuple(r for r in PAPER_RCH if r > 0)
 TIMING_MAPS = ("random-32-32-20", "random-64-64-20")
-CELL_FIELDS = ("controller", "map", "agents", "rch", "seed", "steps", "c_dl", "tau_ms")  # what a cell's result depends on
+# what a cell's result depends on (odrm-astar's: also its budget)
+CELL_FIELDS = ("controller", "map", "agents", "rch", "seed", "steps", "c_dl", "tau_ms", "odrm_budget", "odrm_expansions")
+# odrm-astar's TNCT cells: the expansion budget, given explicitly so a stored cell says which it ran under
+ODRM_GRID_BUDGET = {"odrm_budget": "expansions", "odrm_expansions": DEFAULT_EXPANSIONS}
 
 
 def binding_c_dl(share: float, agents: int, rch: float) -> int:
@@ -132,7 +137,7 @@ def _cell_jobs(parts, cell: dict, rch, dl_share, allocator_agents, ablation_dl_s
         for r in rch:
             out.append(dict(cell, part="grid", controller="hybrid", rch=r))
             if r > 0:
-                out.append(dict(cell, part="grid", controller="odrm-astar", rch=r))
+                out.append(dict(cell, part="grid", controller="odrm-astar", rch=r, **ODRM_GRID_BUDGET))
                 out.append(dict(cell, part="grid", controller="pibt", rch=r))
     if "ablation" in parts:
         abl = {} if ablation_dl_share is None else {"c_dl": binding_c_dl(ablation_dl_share, n, 0.5)}
@@ -164,7 +169,7 @@ def hybrid_jobs(parts, maps, agents, rch, seeds, steps, maps_dir, dl_share, timi
                 out.append(dict(base, map=m, agents=256, seed=s, rch=1.0, part="timing", controller="hybrid"))
             for s in seeds[:3]:
                 out.append(dict(base, map=m, agents=256, seed=s, rch=1.0, part="timing", steps=timing_steps,
-                                controller="odrm-astar", tau_ms=float(timing_tau_ms)))
+                                controller="odrm-astar", odrm_budget="wall", tau_ms=float(timing_tau_ms)))
     seen, uniq = set(), []
     for j in out:
         k = json.dumps({x: j.get(x) for x in CELL_FIELDS}, sort_keys=True)

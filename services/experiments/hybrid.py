@@ -65,8 +65,9 @@ def run_cell(job: dict) -> dict:
     cell = {k: job[k] for k in ("map", "agents", "seed", "controller", "rch", "steps")}
     if job.get("c_dl"):
         cell["radio"] = {"c_dl": job["c_dl"]}
-    if job.get("tau_ms") is not None:
-        cell["tau_ms"] = job["tau_ms"]
+    for k in ("tau_ms", "odrm_budget", "odrm_expansions"):
+        if job.get(k) is not None:
+            cell[k] = job[k]
     if job.get("channel", "fbl") != "fbl":
         cell["channel"] = job["channel"]
     return cell

@@ -31,6 +31,7 @@ import time
 
 import numpy as np
 
+from cloud_server.odrm_astar import DEFAULT_EXPANSIONS
 from services.experiments.grids import BENCH_MAPS
 from services.experiments.stats import mean_ci95
 
@@ -47,7 +48,8 @@ def _maps_dir(maps_dir: str | None) -> str | None:
 
 def episode(map_spec: str, agents: int, seed: int, controller: str, rch: float = 1.0, eps=(0.05, 0.05, 0.0),
             steps: int = 128, tau_ms: float = 20.0, maps_dir: str | None = None, cloud=None,
-            own_cloud_tables: bool = False, all_connected: bool = False) -> dict:
+            own_cloud_tables: bool = False, all_connected: bool = False, odrm_budget: str = "expansions",
+            odrm_expansions: int = DEFAULT_EXPANSIONS) -> dict:
     """One episode through the batch runner with an ideal channel (``--channel ideal``).
 
     ``cloud``: the cloud controller to put behind the link (default: the registry's for
@@ -59,7 +61,7 @@ def episode(map_spec: str, agents: int, seed: int, controller: str, rch: float =
 
     cfg = RunConfig(map=map_spec, agents=agents, steps=steps, seed=seed, controller=controller, rch=rch,
                     channel="ideal", eps_stay=eps[0], eps_side=eps[1], eps_back=eps[2], tau_ms=tau_ms,
-                    maps_dir=_maps_dir(maps_dir))
+                    odrm_budget=odrm_budget, odrm_expansions=odrm_expansions, maps_dir=_maps_dir(maps_dir)).validate()
     run = BatchRun(cfg, cloud=cloud, own_cloud_tables=own_cloud_tables)
     cloud = getattr(run.link, "cloud", None)
     plan_s = time_plan_calls(cloud) if cloud is not None else []  # every plan call's wall time
@@ -89,6 +91,11 @@ def time_plan_calls(cloud) -> list[float]:
 
     cloud.plan = timed
     return times
+
+
+def budget_label(odrm_budget: str, odrm_expansions: int, tau_ms: float) -> str:
+    """odrm-astar's budget in words: "2000 expansions" or "20 ms wall"."""
+    return f"{odrm_expansions} expansions" if odrm_budget == "expansions" else f"{tau_ms:g} ms wall"
 
 
 # ---------------------------------------------------------------------- bench pibt
@@ -128,7 +135,8 @@ def _pibt_timed(map_spec, agents, seed, steps, tau_ms, maps_dir, make_cloud, rep
 
 def bench_pibt(map_spec: str = "random-64-64-20", agents: int = 256, seeds: int = 5, steps: int = 128,
                maps_dir: str | None = None, reference: bool = True, odrm: bool = True, tau_ms: float = 20.0,
-               progress: bool = False, repeats: int = 3) -> dict:
+               progress: bool = False, repeats: int = 3, odrm_budget: str = "expansions",
+               odrm_expansions: int = DEFAULT_EXPANSIONS) -> dict:
     from cloud_server.pibt_controller import PibtController
 
     make_ref = None
@@ -154,7 +162,8 @@ def bench_pibt(map_spec: str = "random-64-64-20", agents: int = 256, seeds: int 
             row.update(ref_tnct=ref["tnct"], ref_plan_ms_mean=ref["plan_ms_mean"], ref_plan_ms_p99=ref["plan_ms_p99"],
                        ref_tables_s=ref["tables_s"], ref_run_s=ref["run_plan_s"], ref_failures=ref["cloud"].failures)
         if odrm:
-            od = episode(map_spec, agents, s, "odrm-astar", 1.0, (0.0, 0.0, 0.0), steps, tau_ms, maps_dir)
+            od = episode(map_spec, agents, s, "odrm-astar", 1.0, (0.0, 0.0, 0.0), steps, tau_ms, maps_dir,
+                         odrm_budget=odrm_budget, odrm_expansions=odrm_expansions)
             row["odrm_tnct"] = od["tnct"]
         rows.append(row)
         if progress:
@@ -191,8 +200,13 @@ def bench_pibt(map_spec: str = "random-64-64-20", agents: int = 256, seeds: int 
 def bench_odrm(maps=BENCH_MAPS, agents=(64, 128), seeds: int = 10, steps: int = 128, tau_ms: float = 20.0,
                rchs=(0.25, 0.5, 0.75, 1.0), scaling_agents: int = 128, scaling_seeds: int = 2,
                maps_dir: str | None = None, plot: str | None = "odrm_scaling.png", progress: bool = False,
-               tnct: bool = True, scaling: bool = True, scaling_taus: tuple = ()) -> dict:
-    out = {"tnct": [], "scaling": [], "tau_ms": tau_ms, "steps": steps,
+               tnct: bool = True, scaling: bool = True, scaling_taus: tuple = (), odrm_budget: str = "expansions",
+               odrm_expansions: int = DEFAULT_EXPANSIONS) -> dict:
+    """``odrm_budget`` / ``odrm_expansions`` / ``tau_ms``: odrm-astar's budget (RunConfig's fields);
+    ``scaling_taus``: wall-clock budgets for the scaling figure, one panel each (default: one panel
+    under the TNCT table's budget)."""
+    budget = dict(odrm_budget=odrm_budget, odrm_expansions=odrm_expansions, tau_ms=tau_ms)
+    out = {"tnct": [], "scaling": [], "tau_ms": tau_ms, "budget": budget_label(**budget), "steps": steps,
            "link": "services.runner.link (ideal channel)"}
     if tnct:
         for mp in maps:
@@ -201,7 +215,7 @@ def bench_odrm(maps=BENCH_MAPS, agents=(64, 128), seeds: int = 10, steps: int = 
                 for s in range(seeds):
                     loc.append(episode(mp, n, s, "local-astar", 1.0, steps=steps, tau_ms=tau_ms,
                                        maps_dir=maps_dir)["tnct"])
-                    r = episode(mp, n, s, "odrm-astar", 1.0, steps=steps, tau_ms=tau_ms, maps_dir=maps_dir)
+                    r = episode(mp, n, s, "odrm-astar", 1.0, steps=steps, maps_dir=maps_dir, **budget)
                     od.append(r["tnct"])
                     c = r.get("cloud", {}).get("odrm", {})
                     ran.append(c.get("ran_frac", float("nan")))
@@ -217,20 +231,23 @@ def bench_odrm(maps=BENCH_MAPS, agents=(64, 128), seeds: int = 10, steps: int = 
     if scaling:
         from services.mapf.maps import resolve_map
 
-        for tau in scaling_taus or (tau_ms,):
+        panels = [dict(budget, odrm_budget="wall", tau_ms=float(t)) for t in scaling_taus] or [budget]
+        for panel in panels:
             for mp in maps:
                 g = resolve_map(mp, _maps_dir(maps_dir))
                 for rch in rchs:
                     ms = []
                     planned = []
                     for s in range(scaling_seeds):
-                        r = episode(mp, scaling_agents, s, "odrm-astar", rch, steps=steps, tau_ms=tau,
-                                    maps_dir=maps_dir)
+                        r = episode(mp, scaling_agents, s, "odrm-astar", rch, steps=steps, maps_dir=maps_dir,
+                                    **panel)
                         ms.extend(np.asarray(r["plan_s"]) * 1e3)
                         planned.append(r.get("cloud", {}).get("odrm", {}).get("planned_mean", float("nan")))
                     ms = np.asarray(ms) if ms else np.zeros(1)
                     row = {"map": mp, "cells": int(g.num_free), "size": f"{g.height}x{g.width}", "rch": rch,
-                           "agents": scaling_agents, "tau_ms": tau, "step_ms_mean": float(ms.mean()),
+                           "agents": scaling_agents, "budget": budget_label(**panel),
+                           "tau_ms": panel["tau_ms"] if panel["odrm_budget"] == "wall" else None,
+                           "step_ms_mean": float(ms.mean()),
                            "step_ms_p10": float(np.percentile(ms, 10)), "step_ms_p50": float(np.percentile(ms, 50)),
                            "step_ms_p90": float(np.percentile(ms, 90)), "step_ms_p99": float(np.percentile(ms, 99)),
                            "planned_mean": float(np.nanmean(planned))}

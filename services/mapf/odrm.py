@@ -39,16 +39,18 @@ lifelong planners (conflicts are resolved inside the window, beyond it agents fo
 individual optimal paths). Both objectives are solved optimally at ``epsilon = 1``; with an
 inflated heuristic ``epsilon > 1`` the cost is at most ``epsilon`` times optimal.
 
-**Anytime.** ``deadline`` is a ``time.perf_counter()`` value, checked at every expansion of
-every (sub-)planner and during back-propagation; the search stops a little before it (6 % of the
-budget, at most 5 ms) to build the answer and free its graph. On timeout it returns the best
+**Anytime.** Two budgets, checked at the same places (every expansion of every (sub-)planner and
+during back-propagation): ``deadline``, a ``time.perf_counter()`` value (the search stops a little
+before it, 6 % of the budget, at most 5 ms, to build the answer and free its graph), and
+``max_expansions``, a count of expansions (the search stops when ``expansions`` reaches it: the
+same answer on any machine under any load). Either or both may be given. On timeout it returns the best
 partial plan (status "partial"): the path to the top-level configuration reached so far with the
 least ``g + h`` (ties: the deepest). If the top level had not reached step 1 yet, the partial plan
 is one step assembled from what is known: each group of the start node's collision set takes the
 step its sub-planner found (its cached policy, or the first step of its own best partial plan) or
 waits, the other agents follow their policies, and colliding moves are cancelled until the step is
 collision-free. :func:`solve_deepening` solves windows ``W = 1, 2, ...`` in turn within one
-budget and keeps the deepest one solved.
+budget (one deadline, one expansion count shared by all windows) and keeps the deepest one solved.
 """
 from __future__ import annotations
 
@@ -74,8 +76,8 @@ class OdrmResult:
     """What a solve produced.
 
     ``status``: "solved" (search completed; cost is within ``epsilon`` of optimal), "partial"
-    (deadline hit, ``paths`` lead to the best configuration reached), "timeout" (deadline hit
-    before any step was planned), "infeasible" (no solution exists).
+    (budget hit: deadline or expansion count; ``paths`` lead to the best configuration reached),
+    "timeout" (budget hit before any step was planned), "infeasible" (no solution exists).
     """
 
     status: str
@@ -162,13 +164,15 @@ def _bits(mask: int) -> list[int]:
 class _Ctx:
     """Shared by all (sub-)planners of one solve."""
 
-    def __init__(self, moves, dists, goals, ext, horizon, epsilon, deadline):
+    def __init__(self, moves, dists, goals, ext, horizon, epsilon, deadline, max_expansions=None):
         self.moves = moves
         self.dists = dists
         self.goals = goals
         self.horizon = horizon
         self.eps = float(epsilon)
         self.deadline = deadline
+        # the expansion budget; the search stops with exactly this many expansions done
+        self.max_expansions = INF if max_expansions is None else int(max_expansions)
         self.expansions = 0
         self.planners: dict[int, _Planner] = {}
         self.counter = itertools.count()
@@ -195,11 +199,17 @@ class _Ctx:
         return p
 
     def check_time(self) -> None:
+        """Before an expansion: stop on either budget, else count the expansion."""
+        if self.expansions >= self.max_expansions:
+            raise _Timeout()
         self.expansions += 1
         if self.deadline is not None and time.perf_counter() > self.deadline:
             raise _Timeout()
 
     def check_deadline(self) -> None:
+        """During back-propagation (no expansion): stop on either budget."""
+        if self.expansions >= self.max_expansions:
+            raise _Timeout()
         if self.deadline is not None and time.perf_counter() > self.deadline:
             raise _Timeout()
 
@@ -505,20 +515,24 @@ class _Planner:
 
 def solve(moves, dists: Sequence, starts: Sequence[int], goals: Sequence[int], ext: Sequence[Sequence[int]] = (),
           horizon: int | None = None, epsilon: float = 1.0, deadline: float | None = None,
-          budget_s: float | None = None) -> OdrmResult:
+          budget_s: float | None = None, max_expansions: int | None = None) -> OdrmResult:
     """Solve one ODrM* instance.
 
     moves[c]: the cells reachable from cell c in one step, c itself included (a list of tuples);
     dists[i][c]: agent i's shortest-path distance from c to its goal (>= 2**29: unreachable);
     ext: external agents' predicted cells per step (index 0 = now); horizon: window length W or
     None to plan until every agent rests on its goal; epsilon >= 1: heuristic inflation;
-    deadline (a perf_counter value) or budget_s: the wall-clock budget.
+    deadline (a perf_counter value) or budget_s: the wall-clock budget; max_expansions: the
+    expansion budget (a count >= 0, deterministic); None: no such budget.
     """
     t_start = time.perf_counter()
     if budget_s is not None:
         deadline = t_start + budget_s if deadline is None else min(deadline, t_start + budget_s)
     if epsilon < 1.0:
         raise ValueError("epsilon must be >= 1")
+    if max_expansions is not None and (isinstance(max_expansions, bool) or int(max_expansions) != max_expansions
+                                       or max_expansions < 0):
+        raise ValueError(f"max_expansions: must be a non-negative integer or None, got {max_expansions!r}")
     k = len(starts)
     starts = tuple(int(s) for s in starts)
     goals = [int(g) for g in goals]
@@ -527,7 +541,8 @@ def solve(moves, dists: Sequence, starts: Sequence[int], goals: Sequence[int], e
     search_deadline = deadline
     if deadline is not None:  # keep time for building the answer and freeing the graph
         search_deadline = deadline - min(5e-3, max(2e-4, 0.06 * (deadline - t_start)))
-    ctx = _Ctx(moves, dists, goals, [list(map(int, p)) for p in ext], horizon, epsilon, search_deadline)
+    ctx = _Ctx(moves, dists, goals, [list(map(int, p)) for p in ext], horizon, epsilon, search_deadline,
+               max_expansions)
     if k == 0:
         return OdrmResult("solved", [], 0.0, 0, 0.0)
     for i in range(k):
@@ -706,17 +721,22 @@ def plan_conflicts(paths: Sequence[Sequence[int]], ext: Sequence[Sequence[int]] 
 
 def solve_deepening(moves, dists: Sequence, starts: Sequence[int], goals: Sequence[int],
                     ext: Sequence[Sequence[int]] = (), horizon: int = 4, epsilon: float = 1.0,
-                    deadline: float | None = None, budget_s: float | None = None) -> OdrmResult:
+                    deadline: float | None = None, budget_s: float | None = None,
+                    max_expansions: int | None = None) -> OdrmResult:
     """Anytime over the horizon: solve windows W = 1, 2, ..., ``horizon`` in turn within one budget and
     return the deepest one solved (or, if even W = 1 was cut short, its partial plan). ``horizon`` on
-    the result's ``horizon`` attribute says which window it is."""
+    the result's ``horizon`` attribute says which window it is. The budget is shared: one deadline,
+    and ``max_expansions`` counts the expansions of all windows together (each window gets what the
+    earlier ones left)."""
     t_start = time.perf_counter()
     if budget_s is not None:
         deadline = t_start + budget_s if deadline is None else min(deadline, t_start + budget_s)
     best = None
     expansions = 0
     for w in range(1, int(horizon) + 1):
-        r = solve(moves, dists, starts, goals, ext, horizon=w, epsilon=epsilon, deadline=deadline)
+        left = None if max_expansions is None else max(0, int(max_expansions) - expansions)
+        r = solve(moves, dists, starts, goals, ext, horizon=w, epsilon=epsilon, deadline=deadline,
+                  max_expansions=left)
         expansions += r.expansions
         if r.status == "solved" or best is None:
             best = r

@@ -9,6 +9,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from cloud_server.odrm_astar import DEFAULT_EXPANSIONS, check_budget
 from services.mapf.grid import ConfigError
 
 MODES = ("batch", "service")
@@ -43,7 +44,11 @@ class RunConfig:
     # hidden state only for a cloud controller that reads it), "positions" (positions only).
     ul_content: str = "paper"
     # Cloud controller knobs.
-    tau_ms: float = 20.0  # ODrM* wall-clock budget per step
+    tau_ms: float = 20.0  # a cloud planner's wall-clock budget per step (odrm-astar: with odrm_budget "wall")
+    # odrm-astar's search budget per step: "expansions" (odrm_expansions ODrM* expansions: the same
+    # plan on any machine under any load; the default) or "wall" (tau_ms of wall-clock time).
+    odrm_budget: str = "expansions"
+    odrm_expansions: int = DEFAULT_EXPANSIONS
     # Service mode.
     tpkt: float = 0.1
     lockstep: bool = False
@@ -125,6 +130,10 @@ class RunConfig:
         self.time_dilation = check_time_dilation(self.time_dilation)
         if self.tau_ms <= 0:
             raise ConfigError(f"tau_ms: must be positive, got {self.tau_ms}")
+        try:
+            check_budget(self.odrm_budget, self.odrm_expansions)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
         if self.edge_processes < 1:
             raise ConfigError(f"edge_processes: must be >= 1, got {self.edge_processes}")
         if self.edge_processes > self.agents:

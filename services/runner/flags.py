@@ -34,7 +34,13 @@ def add_run_flags(p: argparse.ArgumentParser, mode_default: str = "batch") -> No
                    help="radio parameter override, e.g. --radio f0_ghz=3.5 (repeatable; see docs/radio.md)")
     p.add_argument("--ul-content", default=d.ul_content, metavar="paper|intents|positions",
                    help="what a UL carries: peers' hidden states (paper), 3-bit intents, or positions only")
-    p.add_argument("--tau-ms", type=float, default=d.tau_ms, help="cloud planner wall-clock budget per step")
+    p.add_argument("--tau-ms", type=float, default=d.tau_ms,
+                   help="cloud planner wall-clock budget per step (odrm-astar: with --odrm-budget wall)")
+    p.add_argument("--odrm-budget", default=d.odrm_budget, metavar="expansions|wall",
+                   help="odrm-astar's budget per step: --odrm-expansions ODrM* expansions (reproducible on any "
+                        "machine and load) or --tau-ms of wall-clock time")
+    p.add_argument("--odrm-expansions", type=int, default=d.odrm_expansions,
+                   help="odrm-astar's expansion budget per step (with --odrm-budget expansions)")
     p.add_argument("--tpkt", type=float, default=d.tpkt, help="service mode: control-step duration (s)")
     p.add_argument("--lockstep", action="store_true", help="service mode: no deadlines; reproduces batch mode")
     p.add_argument("--edge-processes", type=int, default=d.edge_processes)
@@ -65,6 +71,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      eps_side=args.eps_side, eps_back=args.eps_back, scheduler=args.scheduler, rch=args.rch,
                      channel=args.channel, radio=parse_radio_overrides(args.radio),
                      ul_content=getattr(args, "ul_content", RunConfig.ul_content), tau_ms=args.tau_ms,
+                     odrm_budget=getattr(args, "odrm_budget", RunConfig.odrm_budget),
+                     odrm_expansions=getattr(args, "odrm_expansions", RunConfig.odrm_expansions),
                      tpkt=args.tpkt, lockstep=args.lockstep, edge_processes=args.edge_processes,
                      record=args.record, record_bus=args.record_bus,
                      time_dilation=getattr(args, "time_dilation", None)).validate()

@@ -77,7 +77,8 @@ class Expert:
 
         if kind not in EXPERTS:
             raise ValueError(f"expert: must be one of {', '.join(EXPERTS)}, got {kind!r}")
-        self.planner = CONTROLLERS[EXPERTS[kind]].make_cloud(tau_ms=tau_ms)
+        # the expert keeps its wall-clock budget tau_ms (odrm-astar's default is an expansion count)
+        self.planner = CONTROLLERS[EXPERTS[kind]].make_cloud(tau_ms=tau_ms, budget="wall")
         self.planner.reset(grid, agents, cache, seed)
         self.everyone = np.ones(agents, bool)
 
