@@ -163,13 +163,14 @@ def test_the_budget_reaches_the_controller_and_is_checked():
 
 
 @pytest.mark.parametrize("argv,field", [
-    (["--odrm-budget", "cpu"], "odrm_budget"),
-    (["--odrm-expansions", "0"], "odrm_expansions"),
-    (["--odrm-expansions", "-4"], "odrm_expansions"),
+    (["run", "--steps", "1", "--controller", "odrm-astar", "--odrm-budget", "cpu"], "odrm_budget"),
+    (["run", "--steps", "1", "--controller", "odrm-astar", "--odrm-expansions", "0"], "odrm_expansions"),
+    (["run", "--steps", "1", "--controller", "odrm-astar", "--odrm-expansions", "-4"], "odrm_expansions"),
+    (["bench", "odrm", "--odrm-expansions", "0"], "--odrm-expansions"),
+    (["bench", "pibt", "--odrm-budget", "cpu"], "--odrm-budget"),
 ])
 def test_cli_bad_budget_exit_2(argv, field):
-    p = subprocess.run([sys.executable, "-m", "services.cli", "run", "--steps", "1", "--controller", "odrm-astar",
-                        *argv], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2
     assert p.stderr.strip().splitlines() == [p.stderr.strip()]
     assert p.stderr.startswith(f"cdc: error: {field}: ")
