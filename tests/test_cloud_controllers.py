@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from cloud_server.odrm_astar import OdrmAStar
+from cloud_server.odrm_astar import DEFAULT_EXPANSIONS, OdrmAStar
 from cloud_server.pibt_controller import PibtController
 from cloud_server.reservation import ReservationPlanner
 from edge_agent.local_astar import LocalAStar
@@ -167,8 +167,8 @@ def test_registry_and_batch_runner_with_an_ideal_channel():
     assert min(runs["pibt"]["tnct"], runs["odrm-astar"]["tnct"]) > runs["local-astar"]["tnct"], \
         {k: s["tnct"] for k, s in runs.items()}
     assert runs["reserve-astar"]["events"]["blocked"] > 2 * runs["local-astar"]["events"]["blocked"]
-    # A regression pin besides: the batch runner is deterministic for the seed (ODrM*'s budget is
-    # far above what this instance needs), and these are its TNCTs at this configuration, recorded
+    # A regression pin besides: the batch runner is deterministic for the seed (ODrM*'s default
+    # expansion budget never cuts a solve on this instance, nor did tau_ms = 1000 when it was the budget), and these are its TNCTs at this configuration, recorded
     # when the test was written (local-astar 25). A change in the kernel's draws, the goal stream or
     # a planner shows here first; a deliberate one updates them and says why in its commit.
     pinned = {"local-astar": 25, "odrm-astar": 28, "pibt": 30, "reserve-astar": 23}
@@ -213,12 +213,14 @@ def test_bench_planners_smoke(tmp_path):
     png = tmp_path / "scaling.png"
     from services.experiments.stats import mean_ci95
 
+    # odrm-astar under its default expansion budget: deterministic, whatever the machine's load
     r = run_cdc("bench", "odrm", "--maps", "gen:random:16x16:0.2:seed=1", "--agents", "12", "--seeds", "2",
-                "--steps", "12", "--tau-ms", "1000", "--rch", "0.5,1", "--scaling-agents", "12", "--scaling-seeds", "1",
+                "--steps", "12", "--rch", "0.5,1", "--scaling-agents", "12", "--scaling-seeds", "1",
                 "--plot", png, "--json")
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
     assert len(res["tnct"]) == 1 and len(res["scaling"]) == 2 and png.stat().st_size > 1000
+    assert res["budget"] == f"{DEFAULT_EXPANSIONS} expansions" and res["scaling"][0]["budget"] == res["budget"]
     row = res["tnct"][0]
     assert row["local"] == [4, 2] and row["odrm"] == [4, 2]  # seeds 0, 1 (deterministic)
     assert row["odrm_ci95"] == pytest.approx(mean_ci95([4, 2])[1]) == pytest.approx(12.7062, abs=1e-4)
