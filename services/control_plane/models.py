@@ -100,6 +100,9 @@ _CONSTRAINTS: dict[str, tuple[Any, dict]] = {
                    dict(description="what a UL carries (docs/radio.md); null: the controller's default "
                                     "(intents for hybrid-plan, paper for every other)")),
     "tau_ms": (float, dict(gt=0.0, le=60_000.0, allow_inf_nan=False)),
+    "odrm_budget": (Literal["expansions", "wall"], dict(description="odrm-astar's budget per step: odrm_expansions "
+                                                                    "ODrM* expansions, or tau_ms of wall-clock time")),
+    "odrm_expansions": (int, dict(ge=1, le=10**9, description="odrm-astar's expansion budget per step")),
     "tpkt": (float, dict(gt=0.0, le=60.0, allow_inf_nan=False)),
     "lockstep": (bool, {}),
     "edge_processes": (int, dict(ge=1, le=1024)),
