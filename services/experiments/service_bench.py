@@ -102,6 +102,22 @@ def check_counts(ref_rounds: int, floor_steps: int, compare_steps: int, batch_se
             raise ConfigError(f"{flag}: must be a non-negative integer, got {value}")
 
 
+def batch_interval(cfg, service_summary: dict, seeds: int) -> dict:
+    """Batch mode's TNCT over ``seeds`` seeds (``cfg.seed`` .. ``cfg.seed + seeds - 1``) at the
+    service run's settings and steps: mean, 95 % t-interval, and whether the service run's TNCT
+    lies inside it (the soak's check that its deadlines did not change the outcome)."""
+    from services.experiments.stats import mean_ci95
+    from services.runner.batch import run_batch
+
+    steps = int(service_summary["steps"])
+    vals = [int(run_batch(dataclasses.replace(cfg, mode="batch", steps=steps, seed=int(cfg.seed) + k, record=None,
+                                              time_dilation=None).validate())["tnct"]) for k in range(int(seeds))]
+    m, h = mean_ci95(vals)
+    tnct = int(service_summary["tnct"])
+    return {"seeds": list(range(int(cfg.seed), int(cfg.seed) + int(seeds))), "tnct": vals, "mean": round(m, 2),
+            "ci95": round(h, 2), "service_tnct": tnct, "inside": bool(m - h <= tnct <= m + h)}
+
+
 def soak(cfg, ref_rounds: int = 200, floor_steps: int = 200, floor_bus: bool = True,
          compare_controller: str | None = None, compare_steps: int = 200, batch_ul: bool = False,
          batch_seeds: int = 0) -> dict:
@@ -119,8 +135,6 @@ def soak(cfg, ref_rounds: int = 200, floor_steps: int = 200, floor_bus: bool = T
 
         row["ul_attempts_per_step"] = ul_beside_batch(cfg, s)
     if batch_seeds:
-        from services.runner.ul_compare import batch_interval
-
         row["batch_tnct_interval"] = batch_interval(cfg, s, batch_seeds)
     if compare_controller:
         # Another controller's edge cost, same machine and run (e.g. local-gru beside local-astar).

@@ -5,22 +5,6 @@ from __future__ import annotations
 import dataclasses
 
 
-def batch_interval(cfg, service_summary: dict, seeds: int) -> dict:
-    """Batch mode's TNCT over ``seeds`` seeds (``cfg.seed`` .. ``cfg.seed + seeds - 1``) at the
-    service run's settings and steps: mean, 95 % t-interval, and whether the service run's TNCT
-    lies inside it (the soak's check that its deadlines did not change the outcome)."""
-    from services.experiments.stats import mean_ci95
-    from services.runner.batch import run_batch
-
-    steps = int(service_summary["steps"])
-    vals = [int(run_batch(dataclasses.replace(cfg, mode="batch", steps=steps, seed=int(cfg.seed) + k, record=None,
-                                              time_dilation=None).validate())["tnct"]) for k in range(int(seeds))]
-    m, h = mean_ci95(vals)
-    tnct = int(service_summary["tnct"])
-    return {"seeds": list(range(int(cfg.seed), int(cfg.seed) + int(seeds))), "tnct": vals, "mean": round(m, 2),
-            "ci95": round(h, 2), "service_tnct": tnct, "inside": bool(m - h <= tnct <= m + h)}
-
-
 def ul_beside_batch(cfg, service_summary: dict) -> dict:
     """Run batch mode with ``cfg``'s settings (same map, agents, seed, controller, channel, steps
     as the service run actually made) and put the two UL attempt rates side by side."""
