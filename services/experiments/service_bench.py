@@ -104,8 +104,19 @@ def check_counts(ref_rounds: int, floor_steps: int, compare_steps: int, batch_se
 
 def batch_interval(cfg, service_summary: dict, seeds: int) -> dict:
     """Batch mode's TNCT over ``seeds`` seeds (``cfg.seed`` .. ``cfg.seed + seeds - 1``) at the
-    service run's settings and steps: mean, 95 % t-interval, and whether the service run's TNCT
-    lies inside it (the soak's check that its deadlines did not change the outcome)."""
+    service run's settings and steps, against the service run's TNCT (the soak's check that its
+    deadlines did not change the outcome).
+
+    Three readings, because one seed's TNCT is a draw, not a mean: ``inside`` (the issue's check,
+    the 95 % t-interval of the batch *mean*: a draw from a seed far from the mean falls outside
+    even when service equals batch exactly), ``inside_prediction`` (the 95 % prediction interval
+    of one more seed, ``t s sqrt(1 + 1/n)``: the check that fits a single run) and
+    ``same_seed_diff`` (service minus batch at the soak's own seed, 0 when the deadlines changed
+    nothing)."""
+    import math
+
+    from scipy import stats as st
+
     from services.experiments.stats import mean_ci95
     from services.runner.batch import run_batch
 
@@ -114,8 +125,14 @@ def batch_interval(cfg, service_summary: dict, seeds: int) -> dict:
                                               time_dilation=None).validate())["tnct"]) for k in range(int(seeds))]
     m, h = mean_ci95(vals)
     tnct = int(service_summary["tnct"])
-    return {"seeds": list(range(int(cfg.seed), int(cfg.seed) + int(seeds))), "tnct": vals, "mean": round(m, 2),
-            "ci95": round(h, 2), "service_tnct": tnct, "inside": bool(m - h <= tnct <= m + h)}
+    out = {"seeds": list(range(int(cfg.seed), int(cfg.seed) + int(seeds))), "tnct": vals, "mean": round(m, 2),
+           "ci95": round(h, 2), "service_tnct": tnct, "inside": bool(m - h <= tnct <= m + h),
+           "same_seed_diff": tnct - vals[0]}
+    if len(vals) >= 2:
+        sd = float(st.tstd(vals))
+        p = float(st.t.ppf(0.975, len(vals) - 1)) * sd * math.sqrt(1 + 1 / len(vals))
+        out.update(prediction95=round(p, 2), inside_prediction=bool(m - p <= tnct <= m + p))
+    return out
 
 
 def soak(cfg, ref_rounds: int = 200, floor_steps: int = 200, floor_bus: bool = True,
