@@ -102,6 +102,39 @@ def check_counts(ref_rounds: int, floor_steps: int, compare_steps: int, batch_se
             raise ConfigError(f"{flag}: must be a non-negative integer, got {value}")
 
 
+def batch_interval(cfg, service_summary: dict, seeds: int) -> dict:
+    """Batch mode's TNCT over ``seeds`` seeds (``cfg.seed`` .. ``cfg.seed + seeds - 1``) at the
+    service run's settings and steps, against the service run's TNCT (the soak's check that its
+    deadlines did not change the outcome).
+
+    Three readings, because one seed's TNCT is a draw, not a mean: ``inside`` (the issue's check,
+    the 95 % t-interval of the batch *mean*: a draw from a seed far from the mean falls outside
+    even when service equals batch exactly), ``inside_prediction`` (the 95 % prediction interval
+    of one more seed, ``t s sqrt(1 + 1/n)``: the check that fits a single run) and
+    ``same_seed_diff`` (service minus batch at the soak's own seed, 0 when the deadlines changed
+    nothing)."""
+    import math
+
+    from scipy import stats as st
+
+    from services.experiments.stats import mean_ci95
+    from services.runner.batch import run_batch
+
+    steps = int(service_summary["steps"])
+    vals = [int(run_batch(dataclasses.replace(cfg, mode="batch", steps=steps, seed=int(cfg.seed) + k, record=None,
+                                              time_dilation=None).validate())["tnct"]) for k in range(int(seeds))]
+    m, h = mean_ci95(vals)
+    tnct = int(service_summary["tnct"])
+    out = {"seeds": list(range(int(cfg.seed), int(cfg.seed) + int(seeds))), "tnct": vals, "mean": round(m, 2),
+           "ci95": round(h, 2), "service_tnct": tnct, "inside": bool(m - h <= tnct <= m + h),
+           "same_seed_diff": tnct - vals[0]}
+    if len(vals) >= 2:
+        sd = float(st.tstd(vals))
+        p = float(st.t.ppf(0.975, len(vals) - 1)) * sd * math.sqrt(1 + 1 / len(vals))
+        out.update(prediction95=round(p, 2), inside_prediction=bool(m - p <= tnct <= m + p))
+    return out
+
+
 def soak(cfg, ref_rounds: int = 200, floor_steps: int = 200, floor_bus: bool = True,
          compare_controller: str | None = None, compare_steps: int = 200, batch_ul: bool = False,
          batch_seeds: int = 0) -> dict:
@@ -119,8 +152,6 @@ def soak(cfg, ref_rounds: int = 200, floor_steps: int = 200, floor_bus: bool = T
 
         row["ul_attempts_per_step"] = ul_beside_batch(cfg, s)
     if batch_seeds:
-        from services.runner.ul_compare import batch_interval
-
         row["batch_tnct_interval"] = batch_interval(cfg, s, batch_seeds)
     if compare_controller:
         # Another controller's edge cost, same machine and run (e.g. local-gru beside local-astar).
