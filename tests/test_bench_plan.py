@@ -59,6 +59,7 @@ def test_report_is_the_stored_episodes(ran):
     assert rows[0.0]["hybrid-plan"]["per_seed"] == local
     assert rep["verdicts"]["hybrid-plan >= local-gru in every cell"]["equal at r_ch 0"].startswith("1/1")
     assert rep["missing"] == []
+    assert rep["odrm"]["odrm_budget"] == "expansions"  # the load-independent budget, set on its cells
     assert r1["hybrid-plan_cloud_ms_p50"] > 0
     md = (data / "report.md").read_text()
     assert f"| {MAP} | 16 | 1 |" in md and "Missing: none" in md

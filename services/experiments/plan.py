@@ -51,9 +51,19 @@ ODRM_LAST = ("odrm-astar",)  # run after every other variant (its budget is bein
 PREFIX = "bench-plan/"
 
 
+def odrm_budget_fields() -> dict:
+    """odrm-astar's plan budget, set explicitly on its cells: the RunConfig defaults of its budget
+    fields (the expansion-count budget), so a cell run under the wall-clock budget never stands in."""
+    import dataclasses
+
+    from services.runner.config import RunConfig
+
+    return {f.name: f.default for f in dataclasses.fields(RunConfig) if f.name.startswith("odrm_")}
+
+
 def jobs(maps, agents, rchs, seeds, steps: int, only=None, odrm: dict | None = None) -> list[dict]:
     """The grid's episodes: ``{"variant", "cell"}`` (``cell``: RunConfig fields), odrm-astar's last.
-    ``odrm``: extra RunConfig fields of the odrm-astar cells (its plan budget)."""
+    ``odrm``: the odrm-astar cells' plan-budget fields (default :func:`odrm_budget_fields`)."""
     out = []
     for v, fields in VARIANTS.items():
         if only is not None and v not in only:
@@ -72,8 +82,8 @@ def jobs(maps, agents, rchs, seeds, steps: int, only=None, odrm: dict | None = N
                     for s in seeds:
                         cell = {"map": m, "agents": int(n), "seed": int(s), "rch": float(r), "steps": int(steps),
                                 **fields}
-                        if v == "odrm-astar" and odrm:
-                            cell.update(odrm)
+                        if v == "odrm-astar":
+                            cell.update(odrm_budget_fields() if odrm is None else odrm)
                         out.append({"variant": v, "cell": cell})
     out.sort(key=lambda j: j["variant"] in ODRM_LAST)
     return out
@@ -117,8 +127,10 @@ def resolved(cell: dict) -> dict:
 
 def stored_results(data_dir: Path, cells: list[dict]) -> dict[str, dict]:
     """Per wanted cell (frozen): its result, from any completed cell of any ``bench-plan/`` sweep
-    whose stored (resolved) config equals the cell's resolved config on the fields it records."""
-    want = {_frozen(c): resolved(c) for c in cells}
+    whose stored (resolved) config records every field the cell sets and equals the cell's resolved
+    config on the fields it records (a default that did not exist yet when a cell ran is not
+    assumed; a field the bench sets, such as odrm-astar's budget, must be on record)."""
+    want = {_frozen(c): (set(c), resolved(c)) for c in cells}
     index: dict[tuple, dict[str, str]] = {}  # stored field set -> resolved key -> wanted frozen cell
     out = {}
     for sweep_cells in stored_cells(Path(data_dir), PREFIX, summary=True).values():
@@ -126,8 +138,9 @@ def stored_results(data_dir: Path, cells: list[dict]) -> dict[str, dict]:
             if c["status"] != "completed":
                 continue
             fields = tuple(sorted(c["config"]))
-            if fields not in index:
-                index[fields] = {_frozen({f: r.get(f) for f in fields}): k for k, r in want.items()}
+            if fields not in index:  # a field the cell sets must be recorded (a run from before it existed differs)
+                index[fields] = {_frozen({f: r.get(f) for f in fields}): k for k, (given, r) in want.items()
+                                 if given <= set(fields)}
             k = index[fields].get(_frozen({f: c["config"][f] for f in fields}))
             if k is not None and k not in out:
                 out[k] = _result(c)
@@ -249,7 +262,8 @@ def _odrm_budget(js) -> dict | None:
     cell = next((j["cell"] for j in js if j["variant"] == "odrm-astar"), None)
     if cell is None:
         return None
-    return {k: v for k, v in resolved(cell).items() if k == "tau_ms" or "odrm" in k or "expan" in k}
+    r = resolved(cell)
+    return {k: v for k, v in r.items() if k.startswith("odrm_") or (k == "tau_ms" and r.get("odrm_budget") == "wall")}
 
 
 def report(js: list[dict], results: dict, maps, agents, rchs, seeds) -> dict:
