@@ -247,13 +247,13 @@ def _line(rows: list[dict], rchs) -> dict | None:
             "gain_first_half": first, "gain_second_half": second, "diminishing": first >= second}
 
 
-def _verdict(ok: int, total: int, needed: int, missing: int) -> str:
-    """``needed`` of ``total`` cells must pass; ``missing`` of them have no result."""
+def _verdict(ok: int, total: int, needed: int, missing: int, unit: str = "cells") -> str:
+    """``needed`` of ``total`` cells (or lines) must pass; ``missing`` of them have no result."""
     if ok >= needed:
         return "met"
     if ok + missing < needed:
         return "not met"
-    return f"undecided ({missing} cells not run)"
+    return f"undecided ({missing} {unit} not run)"
 
 
 def _odrm_budget(js) -> dict | None:
@@ -340,9 +340,9 @@ def _verdicts(out, t: _Table, maps, agents, rchs, seeds) -> dict:
     v["TNCT rises with r_ch in every map x N line"] = {
         "rises": f"{rises}/{len(lines)} lines run", "missing": miss,
         "verdict": "not met" if rises < len(lines) else ("met" if not miss else f"undecided ({miss} lines not run)")}
-    v["diminishing returns (gain 0 -> 0.5 >= gain 0.5 -> 1) in >= 12 of 15 lines"] = {
+    v["diminishing returns (gain 0 -> 0.5 >= gain 0.5 -> 1) in >= 80 % of map x N lines (12 of 15)"] = {
         "diminishing": f"{dim}/{len(lines)} lines run", "needed": f"{need_dim} of {n_lines}", "missing": miss,
-        "verdict": _verdict(dim, n_lines, need_dim, miss)}
+        "verdict": _verdict(dim, n_lines, need_dim, miss, "lines")}
     al = out["allocator"]
     al_want = len([c for c in cells if c[2] in SNR_RCH])
     v["score DL vs SNR DL at r_ch 0.25 / 0.5 (paired)"] = {
