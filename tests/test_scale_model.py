@@ -46,3 +46,18 @@ def test_bad_input_is_one_line(args, needle):
     assert r.returncode != 0 and "Traceback" not in r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], r.stderr
+
+
+def test_auto_counts_the_on_board_controller_and_d2d():
+    from services.runner.config import RunConfig
+    from services.runner.scale_model import D2D_EDGE_MS, auto_dilation, edge_extra_ms
+
+    def cfg(c):
+        return RunConfig(mode="service", map="gen:random:32x32:0.2:seed=1", agents=64, edge_processes=16,
+                         controller=c).validate()
+
+    assert edge_extra_ms(cfg("pibt")) == 0.0 == edge_extra_ms(cfg("local-astar"))  # the fit's own edges
+    plan = edge_extra_ms(cfg("hybrid-plan"))  # local-gru edges exchanging intents over d2d
+    assert D2D_EDGE_MS["intents"] <= plan < D2D_EDGE_MS["intents"] + 5.0
+    assert 0.0 <= edge_extra_ms(cfg("local-gru")) < 5.0  # no cloud: no d2d, the net's act only
+    assert auto_dilation(256, 64, 0.1, 2, 0.0, edge_extra=plan) > auto_dilation(256, 64, 0.1, 2, 0.0)

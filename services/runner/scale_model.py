@@ -19,6 +19,8 @@ import math
 import os
 import time
 
+import numpy as np
+
 # role -> (a ms, b ms per agent, c ms per edge process): docs/scale.md's fitted table
 COEFFS = {
     "router": (1.46, 0.0029, 0.112),
@@ -90,10 +92,60 @@ def effective_cores(cores: int, background: float) -> float:
     return min(float(cores), cores * cores / (cores + max(0.0, background)))
 
 
+# The d2d exchange an edge runs before its UL when its cloud side hears FOV peers' payloads
+# (``edge_agent.core.d2d_width`` > 0), per edge-process step, by UL content. Not in the fit (its
+# edges were local-astar: no d2d). Set from two 1,000-step soaks at 256 agents / 64 edge processes
+# (docs/scale.md): edge CPU 2.58 ms (hybrid-plan, intents) and 3.27 ms (hybrid, paper) per step
+# against pibt's local-astar edges' 1.12 ms, less the controllers' own act cost (0.16 / 0.12 ms).
+D2D_EDGE_MS = {"intents": 1.3, "paper": 2.0}
+
+
+def edge_extra_ms(cfg, steps: int = 12) -> float:
+    """The run's edge CPU per edge-process step beyond the fit's (``local-astar`` edges, no d2d):
+    the on-board controller's own act cost beyond ``local-astar``'s, measured on this host (both
+    act ``steps`` times on the run's map for one edge process's share of the agents; median of
+    the steps after two warm-up steps, process CPU time), plus :data:`D2D_EDGE_MS` where the
+    edges exchange d2d payloads. 0 for ``local-astar`` edges without d2d."""
+    import statistics
+
+    from edge_agent import core as edge_core
+
+    from edge_agent.local_astar import LocalAStar
+    from services.mapf.env import EnvConfig, LifelongEnv
+    from services.mapf.maps import resolve_map
+    from services.runner.controllers import CONTROLLERS
+
+    spec = CONTROLLERS[cfg.edge_controller]
+    d2d = 0.0
+    if CONTROLLERS[cfg.controller].cloud is not None:
+        width = edge_core.d2d_width(cfg.ul_content or "paper", edge_core.hidden_dim(spec.make_edge()))
+        d2d = D2D_EDGE_MS.get(cfg.ul_content or "paper", 0.0) if width > 0 else 0.0
+    if spec.edge is LocalAStar:
+        return d2d
+    grid = resolve_map(cfg.map, cfg.maps_dir)
+    k = max(1, -(-int(cfg.agents) // int(cfg.edge_processes)))
+
+    def median_ms(ctl) -> float:
+        env = LifelongEnv(grid, EnvConfig(agents=k, steps=steps + 2, seed=int(cfg.seed), fov=cfg.fov, eps=cfg.eps))
+        ctl.reset(grid, np.arange(k), env.cache, int(cfg.seed))
+        out = []
+        for _ in range(steps + 2):
+            obs = env.observe()
+            t0 = time.process_time()
+            logits = ctl.act(obs)
+            out.append(time.process_time() - t0)
+            env.step(np.argmax(np.where(obs.mask, logits, -np.inf), axis=1))
+        return 1e3 * statistics.median(out[2:])
+
+    return d2d + max(0.0, median_ms(spec.make_edge()) - median_ms(LocalAStar()))
+
+
 def predict(agents: int, edge_processes: int, tpkt: float, cores: int, background: float = 0.0,
-            k: float = 1.0, ul: float = 0.30, intent: float = 0.95) -> dict:
-    """The model's step on this host, against the windows at dilation K (wall ms)."""
+            k: float = 1.0, ul: float = 0.30, intent: float = 0.95, edge_extra: float = 0.0) -> dict:
+    """The model's step on this host, against the windows at dilation K (wall ms). ``edge_extra``:
+    the on-board controller's CPU per edge step beyond local-astar's (:func:`edge_extra_ms`)."""
     cpu = role_cpu_ms(agents, edge_processes)
+    cpu["edge"] += max(0.0, float(edge_extra))
     c_eff = effective_cores(cores, background)
     c_edges = effective_cores(cores, background / EDGE_WEIGHT)  # the edges' share beside the background
     fanout = edge_processes * cpu["edge"] / c_edges + (cpu["router"] + cpu["world"]) / c_eff
@@ -103,16 +155,16 @@ def predict(agents: int, edge_processes: int, tpkt: float, cores: int, backgroun
     return {"cores": cores, "background": round(background, 2), "effective_cores": round(c_eff, 3),
             "fanout_ms": round(fanout, 2), "step_ms": round(step, 2), "ul_wakeups_ms": round(wake_ms, 2),
             "ul_window_ms": round(ul_ms, 2),
-            "intent_window_ms": round(intent_ms, 2), "k": k,
+            "intent_window_ms": round(intent_ms, 2), "k": k, "edge_extra_ms": round(float(edge_extra), 3),
             "overload": fanout > MARGIN * ul_ms or wake_ms > MARGIN * ul_ms or step > MARGIN * intent_ms}
 
 
 def auto_dilation(agents: int, edge_processes: int, tpkt: float, cores: int, background: float,
-                  ul: float = 0.30, intent: float = 0.95) -> float:
+                  ul: float = 0.30, intent: float = 0.95, edge_extra: float = 0.0) -> float:
     """The smallest K (a multiple of :data:`K_STEP`, at least 1) at which the model's fan-out and
     the UL path's wake-ups each fit :data:`MARGIN` of the UL window and its step :data:`MARGIN`
     of the intent window."""
-    p = predict(agents, edge_processes, tpkt, cores, background, 1.0, ul, intent)
+    p = predict(agents, edge_processes, tpkt, cores, background, 1.0, ul, intent, edge_extra)
     need = max(1.0, p["fanout_ms"] / (MARGIN * p["ul_window_ms"]), p["ul_wakeups_ms"] / (MARGIN * p["ul_window_ms"]),
                p["step_ms"] / (MARGIN * p["intent_window_ms"]))
     return math.ceil(need / K_STEP - 1e-9) * K_STEP
@@ -147,10 +199,13 @@ def resolve_time_dilation(cfg):
         return cfg, None
     if cfg.time_dilation != "auto":
         return cfg, {"requested": float(cfg.time_dilation), "k": float(cfg.time_dilation)}
+    extra = edge_extra_ms(cfg)  # before sampling the background: the probe itself is not background
     cores, background = host_cores(), background_load()
-    k = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background)
+    k = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, edge_extra=extra)
     return dataclasses.replace(cfg, time_dilation=k), {
         "requested": "auto", "k": k, "rule": f"smallest multiple of {K_STEP} (>= 1) putting the model's fan-out "
                                              f"and the UL path's wake-ups each within {MARGIN:g} of the UL window "
-                                             f"and its step within {MARGIN:g} of the intent window",
-        "model": predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k)}
+                                             f"and its step within {MARGIN:g} of the intent window; the edge's "
+                                             f"cost includes the on-board controller's measured CPU beyond "
+                                             f"local-astar's",
+        "model": predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k, edge_extra=extra)}
