@@ -50,7 +50,7 @@ def test_bad_input_is_one_line(args, needle):
 
 def test_auto_counts_the_on_board_controller_and_d2d():
     from services.runner.config import RunConfig
-    from services.runner.scale_model import D2D_EDGE_MS, auto_dilation, edge_extra_ms
+    from services.runner.scale_model import D2D_EDGE_MS, auto_dilation, d2d_exchanged, edge_extra_ms
 
     def cfg(c):
         return RunConfig(mode="service", map="gen:random:32x32:0.2:seed=1", agents=64, edge_processes=16,
@@ -61,3 +61,8 @@ def test_auto_counts_the_on_board_controller_and_d2d():
     assert D2D_EDGE_MS["intents"] <= plan < D2D_EDGE_MS["intents"] + 5.0
     assert 0.0 <= edge_extra_ms(cfg("local-gru")) < 5.0  # no cloud: no d2d, the net's act only
     assert auto_dilation(256, 64, 0.1, 2, 0.0, edge_extra=plan) > auto_dilation(256, 64, 0.1, 2, 0.0)
+    # with d2d the fan-out must fit the d2d window (0.2 T_pkt), not the UL window (0.3 T_pkt)
+    assert d2d_exchanged(cfg("hybrid-plan")) and d2d_exchanged(cfg("hybrid"))
+    assert not d2d_exchanged(cfg("pibt")) and not d2d_exchanged(cfg("local-gru"))
+    assert auto_dilation(256, 64, 0.1, 2, 0.0, ul=0.2, edge_extra=plan) > auto_dilation(256, 64, 0.1, 2, 0.0,
+                                                                                        edge_extra=plan)

@@ -100,6 +100,18 @@ def effective_cores(cores: int, background: float) -> float:
 D2D_EDGE_MS = {"intents": 1.3, "paper": 2.0}
 
 
+def d2d_exchanged(cfg) -> bool:
+    """The run's edges exchange d2d payloads before their ULs (a cloud side and a non-empty
+    ``edge_agent.core.d2d_width``): their fan-out must then fit the d2d window, not the UL's."""
+    from edge_agent import core as edge_core
+    from services.runner.controllers import CONTROLLERS
+
+    if CONTROLLERS[cfg.controller].cloud is None:
+        return False
+    content = cfg.ul_content or "paper"
+    return edge_core.d2d_width(content, edge_core.hidden_dim(CONTROLLERS[cfg.edge_controller].make_edge())) > 0
+
+
 def edge_extra_ms(cfg, steps: int = 12) -> float:
     """The run's edge CPU per edge-process step beyond the fit's (``local-astar`` edges, no d2d):
     the on-board controller's own act cost beyond ``local-astar``'s, measured on this host (both
@@ -116,10 +128,7 @@ def edge_extra_ms(cfg, steps: int = 12) -> float:
     from services.runner.controllers import CONTROLLERS
 
     spec = CONTROLLERS[cfg.edge_controller]
-    d2d = 0.0
-    if CONTROLLERS[cfg.controller].cloud is not None:
-        width = edge_core.d2d_width(cfg.ul_content or "paper", edge_core.hidden_dim(spec.make_edge()))
-        d2d = D2D_EDGE_MS.get(cfg.ul_content or "paper", 0.0) if width > 0 else 0.0
+    d2d = D2D_EDGE_MS.get(cfg.ul_content or "paper", 0.0) if d2d_exchanged(cfg) else 0.0
     if spec.edge is LocalAStar:
         return d2d
     grid = resolve_map(cfg.map, cfg.maps_dir)
@@ -199,13 +208,18 @@ def resolve_time_dilation(cfg):
         return cfg, None
     if cfg.time_dilation != "auto":
         return cfg, {"requested": float(cfg.time_dilation), "k": float(cfg.time_dilation)}
+    from services.bus.timing import StepTiming
+
     extra = edge_extra_ms(cfg)  # before sampling the background: the probe itself is not background
+    # With d2d the edges' act and d2d publish must be done by the d2d deadline (0.2 T_pkt), else
+    # their ULs leave with unheard peers; without, by the UL window's end (0.3 T_pkt).
+    ul = StepTiming.d2d if d2d_exchanged(cfg) else StepTiming.ul
     cores, background = host_cores(), background_load()
-    k = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, edge_extra=extra)
+    k = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, ul=ul, edge_extra=extra)
     return dataclasses.replace(cfg, time_dilation=k), {
         "requested": "auto", "k": k, "rule": f"smallest multiple of {K_STEP} (>= 1) putting the model's fan-out "
                                              f"and the UL path's wake-ups each within {MARGIN:g} of the UL window "
                                              f"and its step within {MARGIN:g} of the intent window; the edge's "
                                              f"cost includes the on-board controller's measured CPU beyond "
-                                             f"local-astar's",
-        "model": predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k, edge_extra=extra)}
+                                             f"local-astar's; with d2d the fan-out must fit the d2d window",
+        "model": predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k, ul=ul, edge_extra=extra)}
