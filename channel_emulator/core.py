@@ -37,7 +37,9 @@ class ChannelCore:
         # Scheduling sizes follow what the edges really send: controllers without recurrent
         # state carry no hidden vectors (the FBL draw always charges the real bytes anyway).
         overrides.setdefault("hidden_dim", int(hidden_dim))
-        overrides["ul_content"] = getattr(cfg, "ul_content", "paper")  # scheduling sizes follow the UL content
+        # Scheduling sizes follow the UL content; a config not yet validated (``ul_content`` None, the
+        # controller's default, which validation resolves) is scheduled as the paper's UL.
+        overrides["ul_content"] = getattr(cfg, "ul_content", None) or "paper"
         radio = RadioConfig(**overrides)
         self.radio = radio
         self.air = AirInterface(grid, radio, cfg.scheduler, float(cfg.rch), int(cfg.agents), int(cfg.seed),

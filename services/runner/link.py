@@ -54,7 +54,7 @@ class CloudLink:
             hidden_dim = edge.hidden_dim(CONTROLLERS[cfg.edge_controller].make_edge())
         self.hidden_dim = int(hidden_dim)
         self.cloud = CONTROLLERS[cfg.controller].make_cloud(cfg) if cloud is None else cloud
-        self.ul_content = getattr(cfg, "ul_content", "paper")
+        self.ul_content = getattr(cfg, "ul_content", None) or CONTROLLERS[cfg.controller].default_ul_content
         # Under intents the sender's own h_t rides along only for a cloud that reads it.
         self.sender_hidden = bool(getattr(self.cloud, "reads_sender_hidden", False))
         self.channel = ChannelCore(grid, cfg, hidden_dim=edge.ul_hidden_dim(self.ul_content, self.hidden_dim,
