@@ -77,7 +77,7 @@ def test_prometheus_scrape_equals_the_run_summary(tmp_path):
             # machine; and the launcher calls this with the newest step it drained, so t may skip 100)
             held.append(t)
             sel = f'{{run_id="{launch.run_id}"}}'
-            until = time.monotonic() + 20
+            until = time.monotonic() + 45  # a loaded host's scrapes can time out (900 ms) several in a row
             while len(_query(base, f"cdc_process_resident_memory_bytes{sel}")) < 6 and time.monotonic() < until:
                 time.sleep(0.2)
 
