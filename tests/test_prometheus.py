@@ -73,8 +73,10 @@ def test_prometheus_scrape_equals_the_run_summary(tmp_path):
                 s.put(launch.keys.intent(0), b"\x00garbage\xff")
             s.close()
         if t >= 100 and not held:  # mid-run, hold the launcher until Prometheus has scraped every process's
-            # memory once (a lockstep run of 300 steps can end within a few scrape intervals on an idle
-            # machine; and the launcher calls this with the newest step it drained, so t may skip 100)
+            # memory once. The run is timed (T_pkt = 100 ms: the world lives 20 s), not lockstep: a lockstep
+            # world ran all its steps within a few scrape intervals and exited while the launcher was still
+            # draining step 100, so its memory was never scraped (t may skip 100: the launcher calls this
+            # with every step it drained, in order)
             held.append(t)
             sel = f'{{run_id="{launch.run_id}"}}'
             until = time.monotonic() + 45  # a loaded host's scrapes can time out (900 ms) several in a row
@@ -92,8 +94,8 @@ def test_prometheus_scrape_equals_the_run_summary(tmp_path):
                 pass
             assert prom.poll() is None and time.monotonic() < deadline, (tmp_path / "prometheus.log").read_text()
             time.sleep(0.2)
-        cfg = RunConfig(mode="service", agents=16, steps=300, seed=7, edge_processes=2, controller="pibt",
-                        rch=0.5, lockstep=True)
+        cfg = RunConfig(mode="service", agents=16, steps=200, seed=7, edge_processes=2, controller="pibt",
+                        rch=0.5, tpkt=0.1)
         s = run_service(cfg, run_dir=tmp_path / "svc", faults=faults, metrics_port=metrics_port,
                         metrics_linger_s=30.0)
         assert not (tmp_path / "svc" / "metrics.json").exists()  # (it named the endpoint while it served)
@@ -104,7 +106,7 @@ def test_prometheus_scrape_equals_the_run_summary(tmp_path):
         while _query(base, f"cdc_run_finished{sel}") != {(("run_id", rid),): 1.0}:
             assert time.monotonic() < deadline, "the final scrape never reached Prometheus"
             time.sleep(0.3)
-        assert s["steps"] == 300 and s["packets"]["attempted"] > 0
+        assert s["steps"] == 200 and s["packets"]["attempted"] > 0
         assert _one(base, f"cdc_steps_total{sel}") == s["steps"]
         assert _one(base, f"cdc_tasks_completed_total{sel}") == s["tnct"] > 0
         assert _one(base, f"cdc_step_duration_seconds_count{sel}") == s["steps"]

@@ -155,13 +155,16 @@ def test_short_soak_64_edge_processes(tmp_path):
     def grab(launch, t):
         pids.setdefault("all", launch.pids())
 
+    # At K = 1 the scale model predicts this fan-out overloads a 2-core host (57 ms against a 30 ms UL
+    # window): the misses would measure the host. Auto dilation stretches the windows to fit it.
     cfg = RunConfig(mode="service", map="gen:random:64x64:0.2:seed=1", agents=128, steps=100, seed=0,
-                    edge_processes=64, tpkt=0.1)
+                    edge_processes=64, tpkt=0.1, time_dilation="auto")
     s = run_service(cfg, run_dir=tmp_path / "soak", faults=grab)
     assert s["steps"] == 100 and s["tnct"] > 0
+    assert s["timing"]["dilation"] > 1, s["timing"]
     assert sum(s["bad_messages"].values()) == 0
     assert s["messages"]["unaccounted"] == 0, s["messages"]  # late, maybe; lost, never
-    # A functional bound for a shared CI box; `cdc bench service` measures the 99.5 % target.
-    assert s["deadline_misses"] <= 40, s["deadline_breakdown"]
+    # A functional bound for a shared CI box (5 of 100 steps); `cdc bench service` measures the 99 % target.
+    assert s["deadline_misses"] <= 5, (s["deadline_breakdown"], s["timing"])
     time.sleep(0.3)
     assert len(pids["all"]) == 66 and pids_gone(pids["all"])
