@@ -22,18 +22,24 @@ class Belief:
         # This step's reported pre-sampled local intents (intents ULs), -1 where none arrived: an
         # intent is the action of the step it was drawn for, so it never goes stale into the next.
         self.intents = np.full(num_agents, -1, np.int64)
+        # This step's FOV peers of each decodable UL's sender (the DL bundle's rows): kept from the
+        # one decode, so the cloud never decodes a packet twice in a step.
+        self.peers: dict[int, np.ndarray] = {}
 
     def update(self, t: int, ul: dict[int, bytes], width: int) -> tuple[np.ndarray, int]:
-        """Apply delivered UL packets (agent -> bytes). Returns (reported mask, undecodable count)."""
+        """Apply delivered UL packets (agent -> bytes). Returns (reported mask, undecodable count);
+        :attr:`peers` then maps each decodable packet's key to its sender's FOV peers."""
         reported = np.zeros(self.n, bool)
         self.intents = np.full(self.n, -1, np.int64)
+        self.peers = {}
         bad = 0
-        for _, data in sorted(ul.items()):
+        for key, data in sorted(ul.items()):
             try:
                 msg = packets.decode_ul(data)
             except packets.WireError:
                 bad += 1
                 continue
+            self.peers[int(key)] = msg.peer_ids
             ids = msg.ids
             rc = np.concatenate([msg.sender_pos[None, :], msg.peer_pos.reshape(-1, 2)], axis=0)
             ok = (ids >= 0) & (ids < self.n)
@@ -67,17 +73,19 @@ def dl_packets(t: int, controller: CloudController, view: CloudView, peers_of: d
 
     logits = checked_logits(call_checked(controller.plan, view, who), len(view.answer), who, view.answer)
     # An override travels as actions (8 bit per agent), a residual as quantized logits.
-    actions = np.argmax(logits, axis=1) if controller.mode == "override" else None
-    out = {}
     none = np.zeros(0, np.int64)
     bundle = getattr(controller, "dl_peers", True)
-    for a in answer:
-        ids = np.concatenate([[a], peers_of.get(int(a), none) if bundle else none]).astype(np.int64)
-        if actions is not None:
-            out[int(a)] = packets.encode_dl(t, int(a), ids, actions=actions[ids])
-        else:
-            out[int(a)] = packets.encode_dl(t, int(a), ids, logits=logits[ids])
-    return out
+    rows = [np.concatenate([[a], peers_of.get(int(a), none) if bundle else none]).astype(np.int64) for a in answer]
+    if controller.mode == "override":
+        actions = np.argmax(logits, axis=1)
+        return {int(a): packets.encode_dl(t, int(a), ids, actions=actions[ids]) for a, ids in zip(answer, rows)}
+    # Logits quantize row by row (one scale per row), so every row a bundle carries is quantized
+    # once and sliced into its packets: the same bytes as quantizing each bundle on its own.
+    used = np.unique(np.concatenate(rows))
+    q, s = packets.quantize_logits(logits[used])
+    at = np.full(len(view.answer), -1, np.int64)
+    at[used] = np.arange(len(used))
+    return {int(a): packets.encode_dl_quantized(t, int(a), ids, q[at[ids]], s[at[ids]]) for a, ids in zip(answer, rows)}
 
 
 def dl_batch(t: int, controller: CloudController, view: CloudView,
@@ -89,13 +97,3 @@ def dl_batch(t: int, controller: CloudController, view: CloudView,
     if not getattr(controller, "allocates", False) or not out:
         return out, None
     return out, np.asarray(controller.dl_scores(), np.float64)
-
-
-def ul_peers(ul: dict[int, bytes]) -> dict[int, np.ndarray]:
-    out = {}
-    for a, data in ul.items():
-        try:
-            out[int(a)] = packets.decode_ul(data).peer_ids
-        except packets.WireError:
-            continue
-    return out

@@ -19,7 +19,7 @@ from services.bus.timing import EmuClock, StepTiming
 from services.mapf.grid import Grid
 from services.mapf.heuristics import DistanceCache
 
-from .core import Belief, dl_batch, dl_packets, ul_peers
+from .core import Belief, dl_batch, dl_packets
 
 
 def subscriptions(keys) -> tuple[str, ...]:
@@ -68,7 +68,7 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
             ans = np.asarray(m["answer"], np.int64)
             answer[ans[(ans >= 0) & (ans < num_agents)]] = True
             view = belief.view(t, goals, reported, answer)
-            out, scores = dl_batch(t, controller, view, ul_peers(ul))
+            out, scores = dl_batch(t, controller, view, belief.peers)
             compute, cpu = time.perf_counter() - c0, time.thread_time() - cpu0
             stats["work_cpu_s"] += cpu
             stats["work_wall_s"] += compute

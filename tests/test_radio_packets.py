@@ -153,3 +153,57 @@ def test_bad_scale_is_wire_error():
         with np.errstate(all="raise"):
             with pytest.raises(WireError, match="scale"):
                 decode_ul(msgpack.packb(bad))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(2, 40))
+def test_cloud_dl_bundles_from_rows_quantized_once_are_the_per_bundle_bytes(seed, n):
+    """``cloud_server.core.dl_packets`` quantizes every row once and slices it into the bundles: the
+    bytes equal encoding each bundle's logits on its own (with -inf masks and a one-hot row)."""
+    from cloud_server.core import dl_packets
+    from services.mapf.controller import CloudView
+
+    rng = np.random.default_rng(seed)
+    logits = rng.normal(0, 3, size=(n, 5)).astype(np.float32)
+    logits[rng.random((n, 5)) < 0.2] = -np.inf
+    logits[:, 0] = np.where(np.isinf(logits).all(axis=1), 0.0, logits[:, 0])
+    logits[0] = [-1e9, 0, -1e9, -1e9, -1e9]
+
+    class Residual:
+        mode = "residual"
+
+        def plan(self, view):
+            return logits
+
+    answer = rng.random(n) < 0.6
+    answer[0] = True
+    peers = {int(a): rng.choice(n, size=rng.integers(0, min(n, 9)), replace=False) for a in np.flatnonzero(answer)}
+    view = CloudView(t=3, positions=np.arange(n), last_seen=np.zeros(n, np.int64), goals=np.arange(n),
+                     reported=np.ones(n, bool), answer=answer)
+    out = dl_packets(3, Residual(), view, peers)
+    assert sorted(out) == list(np.flatnonzero(answer))
+    for a, data in out.items():
+        ids = np.concatenate([[a], peers[a]]).astype(np.int64)
+        assert data == encode_dl(3, a, ids, logits=logits[ids])
+    with pytest.raises(WireError, match="quantized rows"):
+        packets.encode_dl_quantized(0, 1, [1, 2], np.zeros((2, 5), np.int8), np.ones(3, np.float32))
+
+
+def test_belief_keeps_each_decodable_uls_peers():
+    from cloud_server.core import Belief
+
+    rng = np.random.default_rng(4)
+    ul = {}
+    for a in (2, 5, 7):
+        m = _ul(rng, 3, None)
+        m.update(sender_id=a, sender_pos=[0, a], peer_ids=[(a + 1) % 9, (a + 2) % 9, (a + 3) % 9],
+                 peer_pos=[[1, 1], [1, 2], [1, 3]])
+        ul[a] = encode_ul(**m)
+    ul[8] = b"\x00garbage"
+    b = Belief(9)
+    reported, bad = b.update(1, ul, 16)
+    assert bad == 1 and sorted(b.peers) == [2, 5, 7]
+    for a in (2, 5, 7):
+        assert np.array_equal(b.peers[a], decode_ul(ul[a]).peer_ids)
+    b.update(2, {}, 16)
+    assert b.peers == {}

@@ -232,14 +232,31 @@ def encode_dl(t: int, receiver_id: int, agent_ids, logits=None, actions=None) ->
         if lg.shape != (k, N_ACTIONS):
             raise WireError(f"logits: must be ({k}, {N_ACTIONS}), got {lg.shape}")
         q, s = quantize_logits(lg)
-        kind, payload, sb = PAYLOAD_LOGITS, q.tobytes(), s.astype("<f4").tobytes()
+        return _pack_dl(t, rid, ids, PAYLOAD_LOGITS, q.tobytes(), s.astype("<f4").tobytes())
     else:
         ac = np.asarray(actions)
         if ac.shape != (k,):
             raise WireError(f"actions: must be ({k},), got {ac.shape}")
         if k and (not np.issubdtype(ac.dtype, np.integer) or ac.min() < 0 or ac.max() >= N_ACTIONS):
             raise WireError(f"actions: must be integers in [0, {N_ACTIONS - 1}]")
-        kind, payload, sb = PAYLOAD_ACTIONS, ac.astype(np.uint8).tobytes(), None
+        return _pack_dl(t, rid, ids, PAYLOAD_ACTIONS, ac.astype(np.uint8).tobytes(), None)
+
+
+def encode_dl_quantized(t: int, receiver_id: int, agent_ids, q: np.ndarray, scale: np.ndarray) -> bytes:
+    """A logits DL packet from rows already quantized by :func:`quantize_logits` (``q`` (k, 5)
+    int8, ``scale`` (k,) float32): the cloud quantizes every row once per step and slices them
+    into its bundles. The same bytes as ``encode_dl(t, r, ids, logits=...)`` of those rows."""
+    t = _check_uint("t", t, _U32_MAX)
+    rid = _check_uint("receiver_id", receiver_id, _U16_MAX)
+    ids = _u16_array("agent_ids", np.asarray(agent_ids, dtype=np.int64).ravel())
+    k = ids.shape[0]
+    q, scale = np.asarray(q), np.asarray(scale)
+    if q.dtype != np.int8 or q.shape != (k, N_ACTIONS) or scale.shape != (k,):
+        raise WireError(f"logits: quantized rows must be ({k}, {N_ACTIONS}) int8 with ({k},) scales")
+    return _pack_dl(t, rid, ids, PAYLOAD_LOGITS, q.tobytes(), scale.astype("<f4").tobytes())
+
+
+def _pack_dl(t: int, rid: int, ids: np.ndarray, kind: int, payload: bytes, sb: bytes | None) -> bytes:
     hdr = _DL_HDR.pack(t, rid, kind)
     return msgpack.packb([VERSION, KIND_DL, hdr, ids.tobytes(), payload, sb], use_bin_type=True)
 

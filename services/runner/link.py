@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from channel_emulator.core import ChannelCore
-from cloud_server.core import Belief, dl_batch, ul_peers
+from cloud_server.core import Belief, dl_batch
 from edge_agent import core as edge
 from services.mapf.controller import Observation
 from services.mapf.grid import Grid
@@ -82,7 +82,7 @@ class CloudLink:
         answer_mask = np.zeros(n, bool)
         answer_mask[answer] = True
         view = self.belief.view(t, obs.goals if goals is None else goals, reported, answer_mask)
-        dl, scores = dl_batch(t, self.cloud, view, ul_peers(delivered_ul))
+        dl, scores = dl_batch(t, self.cloud, view, self.belief.peers)
         delivered_dl = ch.downlink(t, dl, scores=scores)
         answer_mask = np.zeros(n, bool)
         answer_mask[ch.answer] = True  # the DL grants (after the cloud's scores when it allocates)
