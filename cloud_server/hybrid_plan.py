@@ -5,8 +5,13 @@ and 3-bit intents (``ul_content = "intents"``, the controller's default), no hid
 cloud plans the candidates jointly with PIBT against everyone's expected move, ranks them by how
 much the plan disagrees with the intent (weighted by the conflict risk and p_DL), and sends an
 action override to the top C_DL (the DL budget, ``radio.dl_budget``). An agent without a DL does
-its own intent. Nothing here is learned: the learned residual on top of the plan (issue 22,
-item 3) is not built, so ``hybrid-plan`` is the planner alone.
+its own intent. ``hybrid-plan`` is the planner alone: nothing in it is learned.
+
+``hybrid-plan-resid``: the same plan with the learned residual on top (``plan_residual``: a
+small network that may keep, change or drop each planned DL action, the mask applied to its
+final action; weights ``weights/plan-resid.npz``). ``hybrid-plan-noresid``: its ablation, the
+planner alone (``hybrid-plan``'s behaviour under its own name). The residual did not beat the
+planner alone (docs/cloud_policy.md, "the learned residual"), so ``hybrid-plan`` ships without it.
 
 ``hybrid-plan-snr`` (the allocation baseline): the channel grants the DL by SNR rank before the
 cloud plans, and the cloud plans for the granted agents only (no score).
@@ -21,8 +26,10 @@ Decisions:
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -35,6 +42,9 @@ from services.radio.snr_field import SnrField
 
 from .per_map import PerMap
 from .plan_on_belief import BeliefPlan, plan_on_belief
+from .plan_residual import ResidualNet, ResidualStep, residual_step
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 
 class HybridPlan:
@@ -84,12 +94,17 @@ class HybridPlan:
         c_dl = self.c_dl if self.allocates else int(np.count_nonzero(view.answer))
         res = plan_on_belief(self.core, view, c_dl, self.p_dl(np.asarray(view.positions, np.int64)))
         self.last = res
+        res = self.refine(view, res)
         self._scores = res.scores
         self.counts["candidates"] += int(res.candidates.sum())
         self.counts["dl_meant"] += int(res.send.sum())
         self.counts["masked"] += int(res.masked.sum())
         self.plan_s.append(time.perf_counter() - t0)
         return one_hot_logits(res.actions)
+
+    def refine(self, view: CloudView, res: BeliefPlan) -> BeliefPlan:
+        """The plan as sent (the planner alone: unchanged; ``hybrid-plan-resid`` adds its residual)."""
+        return res
 
     def dl_scores(self) -> np.ndarray | None:
         """(N,) the last plan's DL scores for the channel's grant (None: the channel ranks by SNR)."""
@@ -110,3 +125,37 @@ class HybridPlanSnr(HybridPlan):
 
     name = "hybrid-plan-snr"
     allocates = False
+
+
+class HybridPlanNoResid(HybridPlan):
+    """The planner alone under the ablation's name (``hybrid-plan-resid`` without its residual)."""
+
+    name = "hybrid-plan-noresid"
+
+
+class HybridPlanResid(HybridPlan):
+    """``hybrid-plan`` with the learned residual on top of the plan (``plan_residual``).
+
+    ``weights``: the residual's ``.npz`` (default ``weights/plan-resid.npz``, or
+    ``$CDC_PLAN_RESID_WEIGHTS``); ``net``: a :class:`ResidualNet` already loaded (training), or
+    ``untrained = True``: Δℓ = 0 (reproduces ``hybrid-plan``). ``sample_rng``: a generator to
+    sample the final action instead of its argmax (on-policy training only)."""
+
+    name = "hybrid-plan-resid"
+    env_override = "CDC_PLAN_RESID_WEIGHTS"
+
+    def __init__(self, tau_ms: float | None = None, weights: str | Path | None = None, net: ResidualNet | None = None,
+                 untrained: bool = False, sample_rng: np.random.Generator | None = None, **kw):
+        super().__init__(tau_ms, **kw)
+        if net is None and not untrained:
+            net = ResidualNet(weights or os.environ.get(self.env_override) or WEIGHTS_DIR / "plan-resid.npz")
+        self.net, self.sample_rng = net, sample_rng
+        self.last_residual: ResidualStep | None = None
+
+    def refine(self, view: CloudView, res: BeliefPlan) -> BeliefPlan:
+        m = int(res.granted.sum()) if res.granted is not None else 0
+        u = self.sample_rng.random(m) if self.sample_rng is not None else None
+        rs = residual_step(self.core, view, res, self.net, u)
+        self.last_residual = rs
+        self.counts["residual_changed"] = self.counts.get("residual_changed", 0) + int((rs.chosen != rs.plan).sum())
+        return replace(res, actions=rs.actions, send=rs.send, scores=rs.scores)

@@ -59,6 +59,8 @@ class BeliefPlan:
     expected: np.ndarray  # int64: the cell each known agent moves to without a DL (-1 unknown)
     candidates: np.ndarray  # bool: C
     masked: np.ndarray  # bool: in D, dropped by the action mask (6)
+    granted: np.ndarray | None = None  # bool: D, the agents the channel will grant a DL (4)
+    weights: np.ndarray | None = None  # float64: the score (3) before the mask (0 outside the candidates)
 
 
 def expected_next(pibt: Pibt, pos: np.ndarray, known: np.ndarray, intents: np.ndarray) -> np.ndarray:
@@ -113,7 +115,7 @@ def plan_on_belief(pibt: Pibt, view: CloudView, c_dl: int, p_dl: np.ndarray,
     actions = np.where(cand, np.maximum(intents, 0), 0).astype(np.int64)
     empty = np.zeros(n, bool)
     if not cand.any():
-        return BeliefPlan(actions, empty, np.zeros(n), expected, cand, empty.copy())
+        return BeliefPlan(actions, empty, np.zeros(n), expected, cand, empty.copy(), empty.copy(), np.zeros(n))
 
     # (2) every candidate planned, everyone else fixed at its expected cell
     q = pibt.step(pos, goals, cand, np.where(known & ~cand, expected, -1), t).copy()
@@ -130,7 +132,7 @@ def plan_on_belief(pibt: Pibt, view: CloudView, c_dl: int, p_dl: np.ndarray,
     # (4) D: the channel's grant rule on these scores, 1 RB per DL
     dset = grant(w, cand, np.ones(n, np.int64), int(c_dl), int(c_dl), positive_only=True).granted
     if not dset.any():
-        return BeliefPlan(actions, empty, np.zeros(n), expected, cand, empty.copy())
+        return BeliefPlan(actions, empty, np.zeros(n), expected, cand, empty.copy(), dset, w)
     # (5) D alone against everyone's expected move
     fixed = np.where(known & ~dset, expected, -1)
     q = pibt.step(pos, goals, dset, fixed, t)
@@ -149,4 +151,4 @@ def plan_on_belief(pibt: Pibt, view: CloudView, c_dl: int, p_dl: np.ndarray,
     planned_action = np.argmax(hit, axis=1)
     actions[di] = np.where(send[di], planned_action, actions[di])
     scores = np.where(send, w, 0.0)
-    return BeliefPlan(actions, send, scores, expected, cand, masked)
+    return BeliefPlan(actions, send, scores, expected, cand, masked, dset, w)

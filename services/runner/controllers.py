@@ -144,6 +144,18 @@ def _hybrid_plan_snr() -> type:
     return HybridPlanSnr
 
 
+def _hybrid_plan_resid() -> type:
+    from cloud_server.hybrid_plan import HybridPlanResid
+
+    return HybridPlanResid
+
+
+def _hybrid_plan_noresid() -> type:
+    from cloud_server.hybrid_plan import HybridPlanNoResid
+
+    return HybridPlanNoResid
+
+
 def _hybrid_snr() -> type:
     from cloud_server.hybrid import HybridSnr
 
@@ -189,6 +201,13 @@ _ALL = [
                    default_ul_content="intents", radio_defaults={"dl_budget": "binding"}),
     ControllerSpec("hybrid-plan-snr", LocalGru, _hybrid_plan_snr,
                    "hybrid-plan with the DL granted by SNR rank instead of the disagreement score",
+                   default_ul_content="intents", radio_defaults={"dl_budget": "binding"}),
+    ControllerSpec("hybrid-plan-resid", LocalGru, _hybrid_plan_resid,
+                   "hybrid-plan with a learned residual on top of the plan (may keep, change or drop each planned "
+                   "DL action; the action mask still applies)",
+                   default_ul_content="intents", radio_defaults={"dl_budget": "binding"}),
+    ControllerSpec("hybrid-plan-noresid", LocalGru, _hybrid_plan_noresid,
+                   "ablation of hybrid-plan-resid: the planner alone (hybrid-plan's behaviour)",
                    default_ul_content="intents", radio_defaults={"dl_budget": "binding"}),
 ]
 
