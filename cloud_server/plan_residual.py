@@ -17,7 +17,9 @@ and may keep, change or drop the planned DL action::
             outside D (its expected move) or by a higher-priority agent of D (its final move),
             not a swap with one (plan_on_belief's mask (6), applied to the final action);
             the intent is always allowed (choosing it means "no DL": the edge does it anyway)
-    DL    = sent where final != intent, with the planner's score (BeliefPlan.weights)
+    DL    = sent where final != intent, with the planner's score (BeliefPlan.weights); then a
+            sent DL whose cell another agent's final move claims, or a swap with it, is dropped
+            (an agent of D that keeps its intent was checked by no higher-priority agent)
 
 Why so:
 
@@ -51,7 +53,7 @@ from services.mapf.conflicts import believed_unique
 from services.mapf.controller import CloudView
 from services.mapf.pibt import Pibt
 
-from .plan_on_belief import BeliefPlan
+from .plan_on_belief import BeliefPlan, claim_conflicts
 
 FORMAT = "cdc-plan-resid/1"
 N_ACTIONS = 5
@@ -249,6 +251,19 @@ def residual_step(pibt: Pibt, view: CloudView, res: BeliefPlan, net: ResidualNet
         count[cell] += 1
     send[di] = chosen != intent
     actions[di] = chosen
+    # the last check, on everyone's final move: a sent DL into a cell another agent's final move
+    # claims, or a swap with it, is dropped (a lower-priority agent of D that keeps its intent is
+    # checked by no one above); dropping one makes its agent do its intent, so repeat
+    final = np.where(known, expected, -1)
+    final[di] = np.where(send[di], nbr[pos[di], np.maximum(chosen, 0)], expected[di])
+    while send.any():
+        si = np.flatnonzero(send)
+        bad = si[claim_conflicts(pos, final, si, final, size)]
+        if not len(bad):
+            break
+        send[bad] = False
+        final[bad] = expected[bad]
+        actions[bad] = intents[bad]
     weights = res.weights if res.weights is not None else res.scores
     scores = np.where(send, weights, 0.0)
     return ResidualStep(actions, send, scores, di, x, plan, intent, allowed, chosen, logp)

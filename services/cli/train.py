@@ -1,4 +1,5 @@
-"""``cdc train local --stage bc|ac``: the local policy's training stages.
+"""``cdc train local --stage bc|ac``: the local policy's training stages; ``cdc train cloud`` (the
+``hybrid`` residual) and ``cdc train plan-resid`` (``hybrid-plan-resid``'s residual on the plan).
 
 Every field of the stage's config dataclass (``services/train/bc_local.py`` ``BCConfig``,
 ``services/train/ac_local.py`` ``ACConfig``) is a flag (``--dagger-rounds 2``, ``--maps a,b``);
@@ -30,10 +31,10 @@ def cmd_train(args: argparse.Namespace) -> int:
             k, v = flag[2:], rest.pop(0)
         pairs[k.replace("-", "_")] = v
     stage = pairs.pop("stage", None)
-    if args.policy == "cloud":
-        if stage not in (None, "cloud"):
-            raise ValueError(f"--stage: the cloud policy has one stage, got {stage!r}")
-        stage = "cloud"
+    if args.policy in ("cloud", "plan-resid"):
+        if stage not in (None, args.policy):
+            raise ValueError(f"--stage: the {args.policy} policy has one stage, got {stage!r}")
+        stage = args.policy
     elif stage not in ("bc", "ac"):
         raise ValueError(f"--stage: must be one of ac, bc, got {stage!r}")
     run_stage(stage, build_config(stage, pairs), progress=not quiet)
@@ -42,9 +43,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser("train", help="train the learned policies (local: BC, actor-critic; cloud: the residual)",
-                       description="cdc train local --stage bc|ac [--FIELD VALUE ...] | cdc train cloud [--FIELD VALUE "
-                                   "...]: every field of the stage's config dataclass is a flag (services/train/*.py)")
-    p.add_argument("policy", choices=["local", "cloud"])
+                       description="cdc train local --stage bc|ac [--FIELD VALUE ...] | cdc train cloud|plan-resid "
+                                   "[--FIELD VALUE ...]: every field of the stage's config dataclass is a flag (services/train/*.py)")
+    p.add_argument("policy", choices=["local", "cloud", "plan-resid"])
     p.add_argument("overrides", nargs=argparse.REMAINDER, metavar="--stage bc|ac [--quiet] [--FIELD VALUE ...]",
                    help="the stage, --quiet for no progress bar, and config fields")
     p.set_defaults(func=cmd_train)

@@ -6,7 +6,8 @@ from __future__ import annotations
 import dataclasses
 
 STAGES = {"bc": ("services.train.bc_local", "BCConfig"), "ac": ("services.train.ac_local", "ACConfig"),
-          "cloud": ("services.train.cloud", "CloudConfig")}
+          "cloud": ("services.train.cloud", "CloudConfig"),
+          "plan-resid": ("services.train.plan_resid", "PlanResidConfig")}
 
 
 def _config_class(stage: str):
