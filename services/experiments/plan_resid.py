@@ -13,6 +13,8 @@ import argparse
 import json
 import time
 
+import numpy as np
+
 from services.experiments.stats import mean_ci95, paired_diff
 from services.runner.batch import BatchRun
 from services.runner.config import RunConfig
@@ -28,7 +30,8 @@ def episode(controller: str, m: str, n: int, rch: float, seed: int, steps: int, 
                              maps_dir=maps_dir))
     s = run.run()
     counts = (s.get("cloud") or {}).get("hybrid_plan") or {}
-    return {"tnct": int(s["tnct"]), "dl_meant": counts.get("dl_meant"), "changed": counts.get("residual_changed")}
+    return {"tnct": int(s["tnct"]), "dl_meant": counts.get("dl_meant"), "changed": counts.get("residual_changed"),
+            "plan_ms_p50": counts.get("plan_ms_p50")}
 
 
 def compare(maps=MAPS, agents=AGENTS, rchs=RCH, seeds=range(5), steps: int = 128, maps_dir: str | None = None,
@@ -42,7 +45,8 @@ def compare(maps=MAPS, agents=AGENTS, rchs=RCH, seeds=range(5), steps: int = 128
                 row = {"map": m, "agents": n, "rch": r, "seeds": list(seeds), "resid": a, "noresid": b,
                        "resid_mean": mean_ci95(a), "noresid_mean": mean_ci95(b), "diff": paired_diff(a, b),
                        "changed": [e["changed"] for e in got[PAIR[0]]],
-                       "dl_meant": {c: [e["dl_meant"] for e in got[c]] for c in PAIR}}
+                       "dl_meant": {c: [e["dl_meant"] for e in got[c]] for c in PAIR},
+                       "plan_ms_p50": {c: [e["plan_ms_p50"] for e in got[c]] for c in PAIR}}
                 rows.append(row)
                 d = row["diff"]
                 log(f"{m} N={n} r_ch={r}: resid {row['resid_mean'][0]:.1f} noresid {row['noresid_mean'][0]:.1f} "
@@ -51,13 +55,14 @@ def compare(maps=MAPS, agents=AGENTS, rchs=RCH, seeds=range(5), steps: int = 128
 
 
 def table(rows: list[dict]) -> str:
-    out = ["| map | N | r_ch | resid TNCT | noresid TNCT | resid − noresid (95 %) | won/tied/lost | decisions changed |",
-           "|---|---|---|---|---|---|---|---|"]
+    out = ["| map | N | r_ch | resid TNCT | noresid TNCT | resid − noresid (95 %) | won/tied/lost | plan actions changed "
+           "| DLs sent resid / noresid | cloud ms p50 resid / noresid |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         d = r["diff"]
         out.append(f"| {r['map']} | {r['agents']} | {r['rch']} | {r['resid_mean'][0]:.1f} | {r['noresid_mean'][0]:.1f} "
                    f"| {d['mean']:+.1f} ± {d['ci95']:.1f} | {d['won']}/{d['tied']}/{d['lost']} "
-                   f"| {sum(r['changed'])} |")
+                   f"| {sum(r['changed'])} | {sum(r['dl_meant'][PAIR[0]])} / {sum(r['dl_meant'][PAIR[1]])} "
+                   f"| {np.median(r['plan_ms_p50'][PAIR[0]]):.2f} / {np.median(r['plan_ms_p50'][PAIR[1]]):.2f} |")
     return "\n".join(out)
 
 
