@@ -29,10 +29,12 @@ from services.train import plan_resid as tr
 pytestmark = pytest.mark.timeout(300)
 
 CFG = dict(map="gen:random:16x16:0.2:seed=2", agents=24, steps=24, seed=3)
+# dense: plan_on_belief itself sends a few DLs into claimed cells there, which the residual keeps
+DENSE = dict(map="gen:random:16x16:0.2:seed=2", agents=90, steps=60, seed=1)
 
 
-def _actions(controller: str, rch: float, cloud=None) -> list[np.ndarray]:
-    rc = RunConfig(controller=controller, rch=rch, **CFG).validate()
+def _actions(controller: str, rch: float, cloud=None, cfg=CFG) -> list[np.ndarray]:
+    rc = RunConfig(controller=controller, rch=rch, **cfg).validate()
     if cloud is not None:
         cloud.configure(rc)
     run = BatchRun(rc, cloud=cloud)
@@ -60,6 +62,12 @@ def test_zero_init_residual_is_hybrid_plan_action_for_action(tmp_path, monkeypat
     for got in (_actions("hybrid-plan-resid", rch), _actions("hybrid-plan-noresid", rch),
                 _actions("hybrid-plan-resid", rch, HybridPlanResid(untrained=True))):
         assert len(got) == len(ref) and all((a == b).all() for a, b in zip(got, ref))
+
+
+def test_zero_init_residual_is_hybrid_plan_in_a_dense_world():
+    ref = _actions("hybrid-plan", 1.0, cfg=DENSE)
+    got = _actions("hybrid-plan-resid", 1.0, HybridPlanResid(untrained=True), cfg=DENSE)
+    assert all((a == b).all() for a, b in zip(got, ref))
 
 
 def test_a_trained_looking_residual_changes_actions(tmp_path, monkeypatch):
@@ -98,13 +106,24 @@ def test_final_dls_respect_the_mask(seed, n, c_dl, frac_answer, net_seed, tmp_pa
         nxt[s] = nbr[pos[s], rs.actions[s]]
         assert (nbr[pos[s], rs.actions[s]] >= 0).all()  # a legal move
         assert (nxt[s] != res.expected[s]).all()  # a DL only where it changes the move
+        planner_nxt = res.expected.copy()
+        ps = np.flatnonzero(res.send)
+        planner_nxt[ps] = nbr[pos[ps], res.actions[ps]]
         for i in s:
-            others = np.delete(nxt, i)
-            assert nxt[i] not in others, "a DL into a claimed cell"
-            j = np.flatnonzero(pos == nxt[i])
-            assert not (len(j) and j[0] != i and nxt[j[0]] == pos[i]), "a DL that swaps"
+            # the one exemption: the planner's own DL, unchanged, conflicting under its own moves
+            if res.send[i] and rs.actions[i] == res.actions[i] and _conflicts(pos, planner_nxt, i):
+                continue
+            assert not _conflicts(pos, nxt, i), "a DL into a claimed cell or a swap"
         c = res.candidates & ~rs.send
         assert (rs.actions[c] == intents[c]).all()  # without a DL: its own intent
+
+
+def _conflicts(pos: np.ndarray, nxt: np.ndarray, i: int) -> bool:
+    """Agent i moving to nxt[i] meets another agent's next cell, or swaps with it."""
+    if nxt[i] in np.delete(nxt, i):
+        return True
+    j = np.flatnonzero(pos == nxt[i])
+    return bool(len(j) and j[0] != i and nxt[j[0]] == pos[i])
 
 
 def test_npz_round_trip_numpy_equals_torch(tmp_path):
