@@ -81,6 +81,27 @@ def test_auto_k_grows_with_the_load_and_fits_the_model_windows():
     assert scale_model.overload_warnings(RunConfig(**{**CFG, "agents": 12}), cores=2, background=0) == []
 
 
+def test_overload_check_uses_autos_edge_window(monkeypatch):
+    """Edges that exchange d2d must finish their fan-out by the d2d deadline: the pre-run check
+    judges a K by the same window and edge cost as ``auto`` (one rule), so a K that fits the UL
+    window but not the d2d window is an overload, and ``auto``'s K never is."""
+    monkeypatch.setattr(scale_model, "edge_extra_ms", lambda cfg: 1.4)  # hybrid-plan's, measured at a soak's start
+    cfg = RunConfig(map="gen:random:64x64:0.2:seed=1", agents=256, edge_processes=64, mode="service",
+                    controller="hybrid-plan", time_dilation=10.0)
+    assert scale_model.d2d_exchanged(cfg) and scale_model.edge_window(cfg) == (0.2, 1.4, "d2d")
+    ul_only = scale_model.predict(256, 64, 0.1, 2, 0.0, 10.0, ul=0.3, edge_extra=1.4)
+    d2d = scale_model.predict(256, 64, 0.1, 2, 0.0, 10.0, ul=0.2, edge_extra=1.4)
+    assert not ul_only["overload"] and d2d["overload"]  # K = 10 sits between the two windows
+    w = scale_model.overload_warnings(cfg, cores=2, background=0)
+    assert len(w) == 1 and "against a d2d window of 200.0 ms" in w[0], w
+    k = scale_model.auto_dilation(256, 64, 0.1, 2, 0.0, ul=0.2, edge_extra=1.4)
+    assert k > 10 and w[0].endswith(f"K={k:g})")
+    import dataclasses
+    assert scale_model.overload_warnings(dataclasses.replace(cfg, time_dilation=k), cores=2, background=0) == []
+    pibt = dataclasses.replace(cfg, controller="pibt")  # local-astar edges: no d2d, the UL window
+    assert scale_model.edge_window(pibt)[::2] == (0.3, "UL")
+
+
 def test_overload_flag_rules():
     finals = {"channel": {"stats": {"steps": 10, "work_cpu_s": 0.01, "work_wall_s": 0.05}}, "_link": {}}
     world = {"clock_slips": [], "work_cpu_s": 0.01, "work_wall_s": 0.011}

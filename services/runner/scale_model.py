@@ -179,23 +179,36 @@ def auto_dilation(agents: int, edge_processes: int, tpkt: float, cores: int, bac
     return math.ceil(need / K_STEP - 1e-9) * K_STEP
 
 
+def edge_window(cfg) -> tuple[float, float, str]:
+    """What the edges' fan-out must fit, shared by ``auto`` and the overload check: (the window's
+    end as a fraction of T_pkt, the edge's CPU beyond the fit's (:func:`edge_extra_ms`), its name).
+    With d2d the edges' act and d2d publish must be done by the d2d deadline (0.2 T_pkt), else
+    their ULs leave with unheard peers; without, by the UL window's end (0.3 T_pkt)."""
+    from services.bus.timing import StepTiming
+
+    extra = edge_extra_ms(cfg)
+    return (StepTiming.d2d, extra, "d2d") if d2d_exchanged(cfg) else (StepTiming.ul, extra, "UL")
+
+
 def overload_warnings(cfg, cores: int | None = None, background: float | None = None) -> list[str]:
     """One line per predicted overload of a service run with ``cfg`` on this host (empty: none
-    predicted, or batch mode / lockstep, where no deadline binds)."""
+    predicted, or batch mode / lockstep, where no deadline binds). The same model, edge cost and
+    window as ``--time-dilation auto`` (:func:`edge_window`)."""
     if cfg.mode != "service" or cfg.lockstep:
         return []
-    cores = host_cores() if cores is None else cores
-    background = background_load() if background is None else background
     if cfg.time_dilation == "auto":
         return []  # K is picked to fit
+    ul, extra, window = edge_window(cfg)  # before sampling the background: the probe itself is not background
+    cores = host_cores() if cores is None else cores
+    background = background_load() if background is None else background
     k = float(cfg.time_dilation) if cfg.time_dilation is not None else 1.0
-    p = predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k)
+    p = predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k, ul=ul, edge_extra=extra)
     if not p["overload"]:
         return []
-    k_auto = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background)
+    k_auto = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, ul=ul, edge_extra=extra)
     return [f"overload predicted: the scale model puts the fan-out at {p['fanout_ms']} ms and the step at "
             f"{p['step_ms']} ms of wall time on {cores} cores beside {p['background']:g} runnable processes, against a "
-            f"UL window of {p['ul_window_ms']} ms and an intent window of {p['intent_window_ms']} ms at K={k:g}; "
+            f"{window} window of {p['ul_window_ms']} ms and an intent window of {p['intent_window_ms']} ms at K={k:g}; "
             f"deadline results will measure this host's contention (try --time-dilation auto: K={k_auto:g})"]
 
 
@@ -208,12 +221,7 @@ def resolve_time_dilation(cfg):
         return cfg, None
     if cfg.time_dilation != "auto":
         return cfg, {"requested": float(cfg.time_dilation), "k": float(cfg.time_dilation)}
-    from services.bus.timing import StepTiming
-
-    extra = edge_extra_ms(cfg)  # before sampling the background: the probe itself is not background
-    # With d2d the edges' act and d2d publish must be done by the d2d deadline (0.2 T_pkt), else
-    # their ULs leave with unheard peers; without, by the UL window's end (0.3 T_pkt).
-    ul = StepTiming.d2d if d2d_exchanged(cfg) else StepTiming.ul
+    ul, extra, _ = edge_window(cfg)  # before sampling the background: the probe itself is not background
     cores, background = host_cores(), background_load()
     k = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, ul=ul, edge_extra=extra)
     return dataclasses.replace(cfg, time_dilation=k), {
