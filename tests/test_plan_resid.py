@@ -153,9 +153,12 @@ def test_tiny_training_runs_and_is_deterministic(tmp_path):
         with np.load(tmp_path / f"run{k}" / "plan-resid.npz") as z:
             outs.append({f: z[f].copy() for f in z.files if f != "__info__"})
     assert outs[0].keys() == outs[1].keys()
-    assert all((outs[0][f] == outs[1][f]).all() for f in outs[0])
+    # Same seed, shapes and thread count: equal up to float noise (1e-6: GEMM blocking differs between CPUs).
+    for f in outs[0]:
+        np.testing.assert_allclose(outs[0][f], outs[1][f], rtol=0, atol=1e-6, err_msg=f)
     zero = tr.ResidualModule(tr.ResidualConfig()).state_dict()
-    assert not np.array_equal(outs[0]["delta.weight"], zero["delta.weight"].numpy())  # it learned something
+    # it learned something: the zero-initialised last layer moved well beyond that noise
+    assert np.abs(outs[0]["delta.weight"] - zero["delta.weight"].numpy()).max() > 1e-4
 
 
 def test_unknown_weights_file_is_one_line_naming_it(tmp_path):

@@ -132,6 +132,12 @@ def _hybrid() -> type:
     return Hybrid
 
 
+def _plan_defaults() -> dict:
+    """What every hybrid-plan variant ships with: intent ULs and a DL budget that binds,
+    C_DL = min(K_o, round(dl_share N)) (a fresh dict per spec: no spec shares another's)."""
+    return {"default_ul_content": "intents", "radio_defaults": {"dl_budget": "binding"}}
+
+
 def _hybrid_plan() -> type:
     from cloud_server.hybrid_plan import HybridPlan
 
@@ -194,21 +200,20 @@ _ALL = [
                    "hybrid with the DL granted by SNR rank instead of the event-aware score (same checkpoint)"),
     ControllerSpec("hybrid-noeem", LocalGru, _hybrid_noeem,
                    "ablation: the cloud residual without the event estimator and the belief (own checkpoint)"),
-    # hybrid-plan ships with intent ULs and a DL budget that binds: C_DL = min(K_o, round(dl_share N)).
     ControllerSpec("hybrid-plan", LocalGru, _hybrid_plan,
                    "local-gru on board; the cloud plans on its belief (PIBT, intents as moving obstacles) and "
                    "overrides the top C_DL disagreeing agents (intent ULs, binding DL budget)",
-                   default_ul_content="intents", radio_defaults={"dl_budget": "binding"}),
+                   **_plan_defaults()),
     ControllerSpec("hybrid-plan-snr", LocalGru, _hybrid_plan_snr,
                    "hybrid-plan with the DL granted by SNR rank instead of the disagreement score",
-                   default_ul_content="intents", radio_defaults={"dl_budget": "binding"}),
+                   **_plan_defaults()),
     ControllerSpec("hybrid-plan-resid", LocalGru, _hybrid_plan_resid,
                    "hybrid-plan with a learned residual on top of the plan (may keep, change or drop each planned "
                    "DL action; the action mask still applies)",
-                   default_ul_content="intents", radio_defaults={"dl_budget": "binding"}),
+                   **_plan_defaults()),
     ControllerSpec("hybrid-plan-noresid", LocalGru, _hybrid_plan_noresid,
                    "ablation of hybrid-plan-resid: the planner alone (hybrid-plan's behaviour)",
-                   default_ul_content="intents", radio_defaults={"dl_budget": "binding"}),
+                   **_plan_defaults()),
 ]
 
 
