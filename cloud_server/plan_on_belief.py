@@ -14,7 +14,8 @@ call the same :func:`plan_on_belief`. The step, as it reads::
     D = the top C_DL candidates by score (the channel's own grant rule)                 (4)
     q = PIBT over D only, everyone else (C \\ D included) at expected[.]                (5)
     mask: drop the DL of i in D when q[i] is a cell another agent's expected move or a
-          higher-priority planned move claims, or a swap with one                       (6)
+          higher-priority planned move claims, or a swap with one; a dropped DL's agent
+          does its intent, a claim too: repeat until no sent DL meets a claim           (6)
 
 Why each part:
 
@@ -34,6 +35,8 @@ Why each part:
 (6) PIBT never plans two planned agents into one cell or a swap, and reserves fixed agents'
     cells first; but an agent with no candidate left stays, possibly in a claimed cell. Such a
     DL is not sent (the agent does its intent), so a DL never directs an agent into a claim.
+    The masked agent's intent is a new claim, which a DL kept earlier may collide with: the
+    mask repeats until no kept DL collides with any claim (a fixpoint).
 """
 from __future__ import annotations
 
@@ -146,6 +149,15 @@ def plan_on_belief(pibt: Pibt, view: CloudView, c_dl: int, p_dl: np.ndarray,
         for i in pibt.order(di, t, pos).tolist():  # at most C_DL agents
             masked[i] = bool(claim_conflicts(pos, q, np.array([i]), claims, size)[0])
             claims[i] = expected[i] if masked[i] else q[i]  # a masked agent does its intent
+        # A masked agent's intent can claim the cell (or the swap) of a higher-priority DL that was
+        # kept before it was masked: mask to a fixpoint (the masked set only grows, so it ends).
+        while True:
+            live = di[~masked[di]]
+            bad = claim_conflicts(pos, q, live, claims, size)
+            if not bad.any():
+                break
+            masked[live[bad]] = True
+            claims[live[bad]] = expected[live[bad]]
     send = dset & ~masked & (q != expected)
     hit = pibt.nbr[pos[di]] == q[di][:, None]
     planned_action = np.argmax(hit, axis=1)

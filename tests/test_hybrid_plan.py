@@ -115,6 +115,27 @@ def test_action_mask_drops_exactly_the_gated_dl():
     assert not claim_conflicts(pos, np.array([1, 2]), np.array([0]), np.array([-1, 2]), 3)[0]
 
 
+@pytest.mark.parametrize("seed,n", [(3011, 14), (3177, 10), (3265, 14), (3575, 10)])
+def test_mask_reaches_a_fixpoint_when_a_masked_intent_claims_a_kept_dl(seed, n):
+    # Worlds where the first, priority-ordered mask pass keeps a DL and later masks a lower-priority
+    # agent whose intent claims that DL's cell (or swaps with it): before the fixpoint, one agent
+    # was masked and the kept DL collided with the masked agent's intent.
+    grid, rng, pos, goals, n = _world(seed, n)
+    intents = np.where(rng.random(n) < 0.8, _legal_intents(grid, pos, rng), -1)
+    answer = rng.random(n) < 0.7
+    view = CloudView(3, pos.copy(), np.full(n, 3), goals, answer.copy(), answer.copy(), None, intents)
+    res = plan_on_belief(Pibt(grid, n, DistanceCache(grid), seed), view, n, rng.random(n))
+    assert res.masked.sum() == 2  # the first pass's mask and the one the fixpoint adds
+    nbr = grid.neighbors
+    nxt = res.expected.copy()
+    s = np.flatnonzero(res.send)
+    nxt[s] = nbr[pos[s], res.actions[s]]
+    for i in s:
+        assert nxt[i] not in np.delete(nxt, i), "a DL into a claimed cell"
+        j = np.flatnonzero(pos == nxt[i])
+        assert not (len(j) and j[0] != i and nxt[j[0]] == pos[i]), "a DL that swaps"
+
+
 def test_rch_0_is_local_gru_action_for_action():
     cfg = dict(map="gen:random:16x16:0.2:seed=2", agents=20, steps=20, seed=3, rch=0.0)
     acts = {}
