@@ -256,22 +256,14 @@ def residual_step(pibt: Pibt, view: CloudView, res: BeliefPlan, net: ResidualNet
     actions[di] = chosen
     # the last check, on everyone's final move: a sent DL into a cell another agent's final move
     # claims, or a swap with it, is dropped (a lower-priority agent of D that keeps its intent is
-    # checked by no one above); dropping one makes its agent do its intent, so repeat. Exempt: a
-    # DL the planner itself sends, unchanged, that conflicts under the planner's own final moves
-    # (plan_on_belief's output, not the residual's doing), so the untrained residual stays
-    # hybrid-plan exactly
+    # checked by no one above); dropping one makes its agent do its intent, so repeat. The
+    # planner's own DLs pass it (plan_on_belief masks to the same fixpoint), so the untrained
+    # residual stays hybrid-plan exactly
     final = np.where(known, expected, -1)
     final[di] = np.where(send[di], nbr[pos[di], np.maximum(chosen, 0)], expected[di])
-    exempt = np.zeros(n, bool)
-    ps = np.flatnonzero(res.send)
-    if len(ps):
-        planner_final = np.where(known, expected, -1)
-        planner_final[ps] = nbr[pos[ps], res.actions[ps]]
-        exempt[ps[claim_conflicts(pos, planner_final, ps, planner_final, size)]] = True
     while send.any():
         si = np.flatnonzero(send)
         bad = si[claim_conflicts(pos, final, si, final, size)]
-        bad = bad[~(exempt[bad] & (actions[bad] == res.actions[bad]))]
         if not len(bad):
             break
         send[bad] = False
