@@ -9,7 +9,16 @@ import pytest
 from services.experiments.grids import part_sweeps, training_plan
 from services.experiments.verdicts import tnct_table, verdicts
 
-from tests.conftest import assert_usage_error, run_cdc
+from tests.conftest import assert_usage_error, run_cdc, start_cdc
+
+
+def _usage_errors(*cases):
+    """Bad-input runs ``(field, argv)``, started together (they overlap on the cores): each exits 2
+    with one line naming its field."""
+    procs = [(field, start_cdc(*argv)) for field, argv in cases]
+    for field, p in procs:
+        _, err = p.communicate(timeout=120)
+        assert_usage_error(p.returncode, err, field)
 
 
 def _rows(ctrl, m, n, rch, tncts, **extra):
@@ -59,23 +68,24 @@ def test_a_part_runs_resumes_and_reports(tmp_path):
     args = ["reproduce", "allocator", "--quick", "--seeds", "2", "--steps", "6", "--data-dir", data, "--workers", "2"]
     r = run_cdc(*args, timeout=300)
     assert r.returncode == 0, r.stderr
-    assert "reproduce/allocator/default: {'completed': 20}" in r.stderr
+    assert "reproduce/allocator/default: {'completed': 10}" in r.stderr  # 5 allocators x 2 seeds at r_ch 0.5
     r = run_cdc(*args, timeout=120)  # again: the sweep is resumed, nothing runs twice
     assert r.returncode == 0 and "resuming" in r.stderr, r.stderr
-    r = run_cdc("reproduce", "allocator", "--quick", "--seeds", "2", "--steps", "7", "--data-dir", data)
-    assert_usage_error(r.returncode, r.stderr, "--data-dir")  # another grid on the same store
+    _usage_errors(("--data-dir", ["reproduce", "allocator", "--quick", "--seeds", "2", "--steps", "7",
+                                  "--data-dir", data]),  # another grid on the same store
+                  ("--data-dir", ["reproduce", "report", "--data-dir", tmp_path / "none", "--out", tmp_path / "x.md"]),
+                  ("--seeds", ["reproduce", "tnct", "--seeds", "1", "--data-dir", data]))
     out = tmp_path / "docs" / "results.md"
     r = run_cdc("reproduce", "report", "--data-dir", data, "--out", out, timeout=120)
     assert r.returncode == 0, r.stderr
     text = out.read_text()
     assert "## C6 UL allocators" in text and "| C2 `hybrid` ≥ `odrm-astar` at r_ch > 0 | not run | not run |" in text
     v = json.loads(out.with_suffix(".json").read_text())
-    assert len(v["C6"]) == 2 * 3 * 2 and all(c["seeds"] == 2 for c in v["C6"])
-    assert len(v["C6_literal"]) == 2 * 3 * 2 and "## C6 UL allocators (literal settings" in text  # both settings
-    r = run_cdc("reproduce", "report", "--data-dir", tmp_path / "none", "--out", out)
-    assert_usage_error(r.returncode, r.stderr, "--data-dir")
-    r = run_cdc("reproduce", "tnct", "--seeds", "1", "--data-dir", data)
-    assert_usage_error(r.returncode, r.stderr, "--seeds")
+    # per r_ch, each of the 3 other allocators against each of the 2 greedy ones
+    assert len(v["C6"]) == 3 * 2 and all(c["seeds"] == 2 and c["rch"] == 0.5 for c in v["C6"])
+    assert {(c["greedy"], c["other"]) for c in v["C6"]} == {
+        (g, o) for g in ("submodular-ul", "submodular-ul-paper") for o in ("round-robin", "random-k", "topk-snr")}
+    assert len(v["C6_literal"]) == 3 * 2 and "## C6 UL allocators (literal settings" in text  # both settings
 
 
 def test_runtime_verdict_reads_the_exponent_in_n_and_the_map_ratio():
@@ -118,12 +128,10 @@ def test_training_and_service_parts_run_resume_and_report(tmp_path):
     assert len(log) == 1 + 4  # header + one row per iteration
     r = run_cdc("reproduce", "training", "--quick", "--data-dir", data, timeout=120)
     assert r.returncode == 0 and "finished earlier (iteration 3), kept" in r.stderr, r.stderr
-    r = run_cdc("reproduce", "training", "--quick", "--iterations", "6", "--data-dir", data)
-    assert_usage_error(r.returncode, r.stderr, "--data-dir")
-    r = run_cdc("reproduce", "training", "--quick", "--steps", "20", "--data-dir", tmp_path / "other")
-    assert_usage_error(r.returncode, r.stderr, "--steps")
-    r = run_cdc("reproduce", "training", "--quick", "--iterations", "0", "--data-dir", tmp_path / "other")
-    assert_usage_error(r.returncode, r.stderr, "--iterations")
+    _usage_errors(("--data-dir", ["reproduce", "training", "--quick", "--iterations", "6", "--data-dir", data]),
+                  ("--steps", ["reproduce", "training", "--quick", "--steps", "20", "--data-dir", tmp_path / "other"]),
+                  ("--iterations", ["reproduce", "training", "--quick", "--iterations", "0",
+                                    "--data-dir", tmp_path / "other"]))
     r = run_cdc("reproduce", "service", "--quick", "--seeds", "2", "--steps", "12", "--data-dir", data, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "reproduce/service/default: {'completed': 8}" in r.stderr

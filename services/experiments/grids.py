@@ -75,8 +75,10 @@ def part_sweeps(part: str, quick: bool = False, seeds: int | None = None, steps:
         out.append(plan["baselines"])
     elif part == "allocator":
         amap = maps[0] if quick else "random-64-64-20"
+        # quick: one r_ch (each cell is a worker process; the paper's two would double the smoke run)
+        arch = [0.5] if quick else [0.25, 0.5]
         for setting, over in SETTINGS.items():  # the scheduler is the axis; the setting's radio stays
-            add(setting, {"rch": [0.25, 0.5], "scheduler": list(ALLOCATORS), "seed": S},
+            add(setting, {"rch": arch, "scheduler": list(ALLOCATORS), "seed": S},
                 {"map": amap, "agents": agents[1] if quick else 128, "controller": "hybrid",
                  **{k: v for k, v in over.items() if k != "scheduler"}})
     else:
