@@ -227,7 +227,7 @@ def test_bench_hybrid_on_the_ideal_channel_with_a_binding_ablation_budget(tmp_pa
     fbl = dict(jobs[1], channel="fbl")
     assert "channel" in json.loads(cell_key(jobs[1], ck)) and "channel" not in json.loads(cell_key(fbl, ck))
     argv = [sys.executable, "-m", "services.cli", "bench", "hybrid", "--maps", MAP, "--agents", "12", "--seeds", "2",
-            "--steps", "12", "--rch", "0.5", "--parts", "grid,ablation", "--workers", "1", "--json",
+            "--steps", "12", "--rch", "0.5", "--parts", "grid,ablation", "--workers", "2", "--json",
             "--only", "hybrid,hybrid-noeem", "--channel", "ideal", "--ablation-dl-share", "0.25",
             "--data-dir", str(tmp_path / "store")]
     p = subprocess.run(argv, capture_output=True, text=True, timeout=300)
