@@ -76,12 +76,19 @@ def _start_sweep(*args: str) -> subprocess.Popen:
 def test_pool_and_ray_give_identical_cells(head, tmp_path):
     grid = ["--grid", f"map={MAPS}", "--grid", "rch=0.25,1", "--agents", "24", "--steps", "40", "--seed", "3",
             "--workers", "2", "--json"]
-    pool = run_cdc("sweep", "run", *grid, "--data-dir", tmp_path / "pool")
-    ray = run_cdc("sweep", "run", *grid, "--data-dir", tmp_path / "ray", "--backend", "ray",
-                  "--ray-address", head.address)
-    assert pool.returncode == 0, pool.stderr
-    assert ray.returncode == 0, ray.stderr
-    a, b = json.loads(pool.stdout), json.loads(ray.stdout)
+    # both at once (two data dirs; batch cells are logical time, so sharing the cores changes no result)
+    pool = _start_sweep(*grid, "--data-dir", str(tmp_path / "pool"))
+    ray = _start_sweep(*grid, "--data-dir", str(tmp_path / "ray"), "--backend", "ray", "--ray-address", head.address)
+    try:
+        (pool_out, pool_err), (ray_out, ray_err) = pool.communicate(timeout=180), ray.communicate(timeout=180)
+    finally:
+        for p in (pool, ray):
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+    assert pool.returncode == 0, pool_err
+    assert ray.returncode == 0, ray_err
+    a, b = json.loads(pool_out), json.loads(ray_out)
     assert a["backend"]["backend"] == "pool" and b["backend"]["backend"] == "ray"
     assert b["backend"]["ray_address"] == head.address
     assert a["counts"] == b["counts"] == {"completed": 4}
