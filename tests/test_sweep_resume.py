@@ -8,7 +8,7 @@ import pytest
 
 from services.control_plane.serverproc import ServerProcess
 
-from tests.conftest import assert_usage_error, run_cdc
+from tests.conftest import assert_usage_error, start_cdc
 
 TERMINAL = {"completed", "failed", "stopped", "interrupted"}
 
@@ -52,14 +52,16 @@ def test_resume_requeues_only_cells_that_did_not_complete(tmp_path):
 
 
 def test_sweep_run_bad_input_is_one_line(tmp_path):
-    r = run_cdc("sweep", "run", "--resume", "s123", "--grid", "rch=0,1", "--data-dir", tmp_path)
-    assert_usage_error(r.returncode, r.stderr, "--resume")
-    r = run_cdc("sweep", "run", "--resume", "s123", "--data-dir", tmp_path)
-    assert_usage_error(r.returncode, r.stderr, "--resume")
-    assert "no sweep s123" in r.stderr
-    r = run_cdc("sweep", "run", "--grid", "rch=0,1", "--workers", "0", "--data-dir", tmp_path)
-    assert_usage_error(r.returncode, r.stderr, "--workers")
-    r = run_cdc("sweep", "run", "--grid", "bogus=1,2", "--data-dir", tmp_path)
-    assert_usage_error(r.returncode, r.stderr, "grid.bogus")
-    r = run_cdc("sweep", "run", "--data-dir", tmp_path)
-    assert_usage_error(r.returncode, r.stderr, "--grid")
+    cases = {  # started together (they overlap on the cores), each on its own data dir (a run may lock it)
+        "both": (["--resume", "s123", "--grid", "rch=0,1"], "--resume"),
+        "no-such-sweep": (["--resume", "s123"], "--resume"),
+        "workers": (["--grid", "rch=0,1", "--workers", "0"], "--workers"),
+        "bad-axis": (["--grid", "bogus=1,2"], "grid.bogus"),
+        "no-grid": ([], "--grid"),
+    }
+    procs = {k: start_cdc("sweep", "run", *argv, "--data-dir", tmp_path / k) for k, (argv, _) in cases.items()}
+    for k, p in procs.items():
+        _, err = p.communicate(timeout=120)
+        assert_usage_error(p.returncode, err, cases[k][1])
+        if k == "no-such-sweep":
+            assert "no sweep s123" in err
