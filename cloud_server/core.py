@@ -28,37 +28,43 @@ class Belief:
 
     def update(self, t: int, ul: dict[int, bytes], width: int) -> tuple[np.ndarray, int]:
         """Apply delivered UL packets (agent -> bytes). Returns (reported mask, undecodable count);
-        :attr:`peers` then maps each decodable packet's key to its sender's FOV peers."""
+        :attr:`peers` then maps each decodable packet's key to its sender's FOV peers.
+
+        Packets apply in key order, a later report of an agent overwriting an earlier one; all
+        packets are decoded together (``packets.decode_ul_batch``) and written in one pass,
+        each agent taking its last row (:func:`_last_rows`)."""
         reported = np.zeros(self.n, bool)
         self.intents = np.full(self.n, -1, np.int64)
-        self.peers = {}
-        bad = 0
-        for key, data in sorted(ul.items()):
-            try:
-                msg = packets.decode_ul(data)
-            except packets.WireError:
-                bad += 1
-                continue
-            self.peers[int(key)] = msg.peer_ids
-            ids = msg.ids
-            rc = np.concatenate([msg.sender_pos[None, :], msg.peer_pos.reshape(-1, 2)], axis=0)
-            ok = (ids >= 0) & (ids < self.n)
-            self.positions[ids[ok]] = rc[ok, 0] * width + rc[ok, 1]
-            self.last_seen[ids[ok]] = t
-            reported[ids[ok]] = True
-            if msg.intents is not None:
-                self.intents[ids[ok]] = msg.intents[ok]
-                if msg.hidden is not None and self.hidden is not None and ok[0] \
-                        and msg.hidden.shape[1] == self.hidden.shape[1]:
-                    self.hidden[ids[0]] = msg.hidden[0]  # an intents UL carries the sender's own h_t only
-            elif msg.hidden is not None and self.hidden is not None and msg.hidden.shape[1] == self.hidden.shape[1]:
-                self.hidden[ids[ok]] = msg.hidden[ok]
-        return reported, bad
+        keys = sorted(ul)
+        b = packets.decode_ul_batch([ul[k] for k in keys], 0 if self.hidden is None else self.hidden.shape[1])
+        st = b.start
+        self.peers = {int(keys[i]): b.ids[st[p] + 1:st[p + 1]] for p, i in enumerate(b.index.tolist())}
+        ok = b.ids < self.n  # uint16 on the wire: never negative
+        rows = _last_rows(b.ids, ok)
+        a = b.ids[rows]
+        self.positions[a] = b.pos[rows, 0] * width + b.pos[rows, 1]
+        self.last_seen[a] = t
+        reported[a] = True
+        rows = _last_rows(b.ids, ok & b.has_intents)
+        self.intents[b.ids[rows]] = b.intents[rows]
+        if self.hidden is not None and len(b.hidden_rows):
+            keep = ok[b.hidden_rows]
+            h_ids = b.ids[b.hidden_rows[keep]]
+            last = _last_rows(h_ids, np.ones(len(h_ids), bool))
+            self.hidden[h_ids[last]] = b.hidden[keep][last]
+        return reported, b.bad
 
     def view(self, t: int, goals: np.ndarray, reported: np.ndarray, answer: np.ndarray) -> CloudView:
         return CloudView(t, self.positions.copy(), self.last_seen.copy(), np.asarray(goals, np.int64).copy(),
                          reported, answer, None if self.hidden is None else self.hidden.copy(),
                          self.intents.copy())
+
+
+def _last_rows(ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Row indices, among the rows where ``mask`` holds, of each distinct id's last row."""
+    rows = np.flatnonzero(mask)[::-1]
+    _, first = np.unique(ids[rows], return_index=True)
+    return rows[first]
 
 
 def dl_packets(t: int, controller: CloudController, view: CloudView, peers_of: dict[int, np.ndarray]) -> dict[int, bytes]:

@@ -51,7 +51,7 @@ from services.radio.snr_field import SnrField
 
 from .context import ContextBuilder, ContextConfig, PerMap
 from .dl_alloc import DEFAULT_OMEGA, DlInputs, Priorities, dl_scores, event_score, gate_crops, refinement_kl
-from .mirror import Mirror
+from .mirror import CONV_ROWS, Mirror
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 # The mirror is the edge's own checkpoint (a file, not an import: cloud and edge share no code).
@@ -160,7 +160,7 @@ class Hybrid:
         ctx, x = self.context(view)
         t1 = time.perf_counter()
         with torch.inference_mode():
-            out = self.net(torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(ctx.logits))
+            out = self.net(torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(ctx.logits), conv_rows=CONV_ROWS)
         delta = out.delta.numpy()
         t2 = time.perf_counter()
         res = np.zeros((self.n, 5), np.float32)

@@ -45,6 +45,12 @@ from services.mapf.grid import Grid
 from services.mapf.observe import PaddedMaps, observe_all
 
 
+# The convolutions of the cloud's batched forward passes run on the batch padded to a multiple of
+# this many agents: the same bits, and a handful of oneDNN primitive shapes instead of one new
+# shape (1-4 ms to build) per call (``services.learn.local_net.relu_convs``).
+CONV_ROWS = 16
+
+
 def _f32(x) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
 
@@ -101,7 +107,7 @@ class Mirror:
         if fov.ndim != 4 or fov.shape[1:] != (3, self.fov, self.fov):
             raise ValueError(f"fov: the checkpoint {self.path} expects (n, 3, {self.fov}, {self.fov}), got {fov.shape}")
         with torch.inference_mode():
-            lg, v, hn = self.net.step(_f32(fov), _f32(goal_vec), _f32(coords), _f32(h))
+            lg, v, hn = self.net.step(_f32(fov), _f32(goal_vec), _f32(coords), _f32(h), conv_rows=CONV_ROWS)
         return lg.numpy(), v.numpy(), hn.numpy()
 
 

@@ -351,3 +351,28 @@ def test_only_agents_near_an_answered_agent_are_steered_and_the_rest_still_carry
     # differed by <= 1.1e-8 on an AVX-512 EPYC). Crop values are probabilities and 0/1 maps, so
     # 1e-6 is far below any difference a far agent could make (a whole cell's mass).
     np.testing.assert_allclose(ctx.x[0], full.x[i0], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 16, 33, 131, 250])
+def test_padded_convolutions_give_the_same_bits(n):
+    """The mirror's GRU step and CloudNet convolve the batch padded to a multiple of CONV_ROWS
+    (cached oneDNN primitives): every output row equals the unpadded pass bit for bit."""
+    from cloud_server.hybrid import WEIGHTS_DIR as CLOUD_WEIGHTS
+    from cloud_server.mirror import CONV_ROWS
+    from services.learn import cloud_net
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(n)
+    m = Mirror(WEIGHTS_DIR / "local-gru.npz")
+    fov = torch.from_numpy((rng.random((n, 3, 7, 7)) < 0.3).astype(np.float32))
+    gv, co = (torch.from_numpy(rng.normal(size=(n, 2)).astype(np.float32)) for _ in range(2))
+    h = torch.from_numpy(rng.normal(size=(n, m.d_h)).astype(np.float32))
+    net = cloud_net.load_npz(str(CLOUD_WEIGHTS / "hybrid.npz")).eval()
+    x = torch.from_numpy(rng.random((n, net.cfg.in_channels, 7, 7)).astype(np.float32))
+    lg = torch.from_numpy(rng.normal(size=(n, 5)).astype(np.float32))
+    with torch.inference_mode():
+        for a, b in zip(m.net.step(fov, gv, co, h), m.net.step(fov, gv, co, h, conv_rows=CONV_ROWS)):
+            assert a.shape == b.shape and torch.equal(a, b)
+        plain, padded = net(x, lg), net(x, lg, conv_rows=CONV_ROWS)
+        for f in ("delta", "value", "relief", "risk"):
+            assert torch.equal(getattr(plain, f), getattr(padded, f)), f

@@ -207,3 +207,120 @@ def test_belief_keeps_each_decodable_uls_peers():
         assert np.array_equal(b.peers[a], decode_ul(ul[a]).peer_ids)
     b.update(2, {}, 16)
     assert b.peers == {}
+
+
+def _mixed_uls(rng, n_packets: int, d_h: int, n_ids: int = 40):
+    """UL packets of every kind one delivery can hold: paper (d_h), positions only, intents with
+    and without the sender's h, another width, ids beyond the fleet, bad scales, garbage."""
+    out = []
+    for j in range(n_packets):
+        kind = rng.integers(0, 8)
+        k = int(rng.integers(0, 6))
+        ids = rng.choice(n_ids + 5, size=k + 1, replace=False)  # some beyond the fleet of n_ids
+        pos = rng.integers(0, 64, size=(k + 1, 2))
+        base = dict(t=3, sender_id=int(ids[0]), sender_pos=pos[0], peer_ids=ids[1:], peer_pos=pos[1:])
+        h = rng.normal(0, 2, size=(k + 1, d_h)).astype(np.float32)
+        if kind == 0:
+            out.append(encode_ul(**base))
+        elif kind == 1:
+            out.append(encode_ul(**base, hidden=h[:1], intents=rng.integers(0, 5, k + 1)))
+        elif kind == 2:
+            out.append(encode_ul(**base, intents=rng.integers(0, 5, k + 1)))
+        elif kind == 3:
+            out.append(encode_ul(**base, hidden=rng.normal(0, 1, (k + 1, d_h + 3)).astype(np.float32)))
+        elif kind == 4:
+            f = msgpack.unpackb(encode_ul(**base, hidden=h))
+            f[6] = np.where(np.arange(k + 1) == k, np.float32(-1.0), np.float32(0.5)).astype("<f4").tobytes()
+            out.append(msgpack.packb(f))
+        elif kind == 5:
+            good = bytearray(encode_ul(**base, hidden=h))
+            good[int(rng.integers(0, len(good)))] ^= int(rng.integers(1, 256))
+            out.append(bytes(good))
+        else:
+            out.append(encode_ul(**base, hidden=h))
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(0, 30))
+def test_ul_batch_decode_equals_decode_ul_packet_by_packet(seed, n):
+    rng = np.random.default_rng(seed)
+    d_h = 8
+    datas = _mixed_uls(rng, n, d_h)
+    b = packets.decode_ul_batch(datas, d_h)
+    singles = []
+    for i, data in enumerate(datas):
+        try:
+            singles.append((i, decode_ul(data)))
+        except WireError:
+            pass
+    assert b.bad == n - len(singles) and b.index.tolist() == [i for i, _ in singles]
+    hidden_at = dict(zip(b.hidden_rows.tolist(), b.hidden))
+    for p, (_, m) in enumerate(singles):
+        r0, r1 = b.start[p], b.start[p + 1]
+        assert np.array_equal(b.ids[r0:r1], m.ids)
+        assert np.array_equal(b.pos[r0:r1], np.concatenate([m.sender_pos[None], m.peer_pos.reshape(-1, 2)]))
+        if m.intents is None:
+            assert not b.has_intents[r0:r1].any() and (b.intents[r0:r1] == -1).all()
+        else:
+            assert b.has_intents[r0:r1].all() and np.array_equal(b.intents[r0:r1], m.intents)
+        want = {} if m.hidden is None or m.hidden.shape[1] != d_h else \
+            {r0 + j: m.hidden[j] for j in range(m.hidden.shape[0])}
+        got = {r: hidden_at[r] for r in range(r0, r1) if r in hidden_at}
+        assert sorted(got) == sorted(want)
+        for r in want:
+            assert np.array_equal(got[r], want[r])  # the same float32 bits
+
+
+def _belief_reference(belief, t: int, ul: dict, width: int):
+    """The belief update one packet at a time (the rule :meth:`Belief.update` implements)."""
+    reported = np.zeros(belief.n, bool)
+    belief.intents = np.full(belief.n, -1, np.int64)
+    belief.peers = {}
+    bad = 0
+    for key, data in sorted(ul.items()):
+        try:
+            msg = decode_ul(data)
+        except WireError:
+            bad += 1
+            continue
+        belief.peers[int(key)] = msg.peer_ids
+        ids = msg.ids
+        rc = np.concatenate([msg.sender_pos[None, :], msg.peer_pos.reshape(-1, 2)], axis=0)
+        ok = (ids >= 0) & (ids < belief.n)
+        belief.positions[ids[ok]] = rc[ok, 0] * width + rc[ok, 1]
+        belief.last_seen[ids[ok]] = t
+        reported[ids[ok]] = True
+        if msg.intents is not None:
+            belief.intents[ids[ok]] = msg.intents[ok]
+            if msg.hidden is not None and belief.hidden is not None and ok[0] \
+                    and msg.hidden.shape[1] == belief.hidden.shape[1]:
+                belief.hidden[ids[0]] = msg.hidden[0]
+        elif msg.hidden is not None and belief.hidden is not None and msg.hidden.shape[1] == belief.hidden.shape[1]:
+            belief.hidden[ids[ok]] = msg.hidden[ok]
+    return reported, bad
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), with_hidden=st.booleans())
+def test_belief_update_equals_the_packet_by_packet_rule(seed, with_hidden):
+    """Overlapping reports (an agent in several packets: the last in key order wins), every UL kind,
+    ids beyond the fleet and undecodable packets, over three steps."""
+    from cloud_server.core import Belief
+
+    rng = np.random.default_rng(seed)
+    n, d_h = 40, 8
+    fast, ref = Belief(n, d_h if with_hidden else None), Belief(n, d_h if with_hidden else None)
+    for t in range(3):
+        datas = _mixed_uls(rng, int(rng.integers(0, 25)), d_h, n)
+        ul = {int(k): d for k, d in zip(rng.choice(1000, size=len(datas), replace=False), datas)}
+        got, want = fast.update(t, ul, 64), _belief_reference(ref, t, ul, 64)
+        assert np.array_equal(got[0], want[0]) and got[1] == want[1]
+        for f in ("positions", "last_seen", "intents"):
+            assert np.array_equal(getattr(fast, f), getattr(ref, f)), f
+        assert (fast.hidden is None) == (ref.hidden is None)
+        if fast.hidden is not None:
+            assert np.array_equal(fast.hidden, ref.hidden)
+        assert sorted(fast.peers) == sorted(ref.peers)
+        for k in ref.peers:
+            assert np.array_equal(fast.peers[k], ref.peers[k])

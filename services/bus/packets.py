@@ -311,6 +311,102 @@ def decode_ul(data: bytes) -> UlPacket:
     return UlPacket(int(t), int(ids[0]), pos[0].copy(), ids[1:].copy(), pos[1:].copy(), hidden, intents)
 
 
+@dataclass
+class UlBatch:
+    """UL packets decoded together (:func:`decode_ul_batch`): the rows of every packet that
+    decodes, concatenated in the order given; packet p's rows are ``start[p]:start[p + 1]``,
+    its sender first."""
+
+    index: np.ndarray  # (P,) position in the input of each packet that decoded
+    bad: int  # packets that did not (those decode_ul refuses)
+    start: np.ndarray  # (P + 1,) row offsets
+    ids: np.ndarray  # (R,) int64
+    pos: np.ndarray  # (R, 2) int64 row, col
+    intents: np.ndarray  # (R,) int64 pre-sampled intents, -1 in packets without an intents field
+    has_intents: np.ndarray  # (R,) bool: the row's packet is an intents UL
+    hidden_rows: np.ndarray  # (H,) increasing row indices whose hidden state of width d_h came along
+    hidden: np.ndarray  # (H, d_h) float32 dequantized, rows of hidden_rows
+
+
+def decode_ul_batch(datas, d_h: int) -> UlBatch:
+    """Decode many UL packets at once: the same values as :func:`decode_ul` packet by packet
+    (tested), in one concatenation and one dequantization instead of ~20 small NumPy calls per
+    packet (the cloud's belief update of ~130 packets took ~6 ms in those). A packet that
+    :func:`decode_ul` refuses is counted in ``bad`` and left out. Hidden states of a width other
+    than ``d_h`` are checked but not returned (the caller keeps one width)."""
+    d_h = int(d_h)
+    index, ks, ids_b, pos_b, intents, q_b, s_b, h_first = [], [], [], [], [], [], [], []
+    bad = 0
+    for i, data in enumerate(datas):
+        try:
+            msg = _unpack(data, KIND_UL, (7, 8))
+            t, dh = _UL_HDR.unpack(_bin("header", msg[2], _UL_HDR.size))
+            ib = _bin("ids", msg[3])
+            if len(ib) % 2 or len(ib) == 0:
+                raise WireError("wire: field ids has a bad length")
+            k = len(ib) // 2
+            pb = _bin("pos", msg[4], 4 * k)
+            it = unpack_intents(_bin("intents", msg[7]), k) if len(msg) == 8 else None
+            rows = k if it is None else 1
+            if dh == 0:
+                if msg[5] is not None or msg[6] is not None:
+                    raise WireError("wire: hidden payload present with d_h = 0")
+                qb = sb = None
+            else:
+                qb, sb = _bin("hidden", msg[5], rows * dh), _bin("scales", msg[6], 4 * rows)
+                if dh != d_h:  # checked as decode_ul would, not kept
+                    dequantize_rows(np.frombuffer(qb, np.int8).reshape(rows, dh), np.frombuffer(sb, "<f4"))
+                    qb = sb = None
+        except WireError:
+            bad += 1
+            continue
+        index.append(i)
+        ks.append(k)
+        ids_b.append(ib)
+        pos_b.append(pb)
+        intents.append(it)
+        q_b.append(qb)
+        s_b.append(sb)
+        h_first.append(it is not None)
+    p = len(index)
+    k_arr = np.asarray(ks, np.int64)
+    keep = np.ones(p, bool)
+    carries = np.array([q is not None for q in q_b], bool)
+    rows_of = np.where(np.asarray(h_first, bool), 1, k_arr)
+    hid = np.zeros((0, d_h), np.float32)
+    if carries.any():
+        q = np.frombuffer(b"".join(b for b in q_b if b is not None), np.int8).reshape(-1, d_h)
+        sc = np.frombuffer(b"".join(b for b in s_b if b is not None), "<f4").astype(np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):
+            hid = (q.astype(np.float32) * sc[:, None]).astype(np.float32)
+        row_ok = np.isfinite(sc) & (sc > 0) & np.isfinite(hid).all(axis=1)
+        if not row_ok.all():  # the packets decode_ul would refuse ("bad quantization scale")
+            owner = np.repeat(np.flatnonzero(carries), rows_of[carries])
+            keep[owner[~row_ok]] = False
+            hid = hid[keep[owner]]
+    if not keep.all():
+        bad += int((~keep).sum())
+        sel = np.flatnonzero(keep)
+        index, k_arr, carries, rows_of = [index[j] for j in sel], k_arr[sel], carries[sel], rows_of[sel]
+        ids_b, pos_b, intents = [ids_b[j] for j in sel], [pos_b[j] for j in sel], [intents[j] for j in sel]
+        h_first = [h_first[j] for j in sel]
+    start = np.zeros(len(index) + 1, np.int64)
+    np.cumsum(k_arr, out=start[1:])
+    ids = np.frombuffer(b"".join(ids_b), "<u2").astype(np.int64)
+    pos = np.frombuffer(b"".join(pos_b), "<u2").astype(np.int64).reshape(-1, 2)
+    has_int = np.repeat(np.asarray(h_first, bool), k_arr)
+    it_rows = np.full(len(ids), -1, np.int64)
+    if has_int.any():
+        it_rows[has_int] = np.concatenate([a for a in intents if a is not None])
+    # hidden rows: every row of a packet carrying one per agent, the sender's row of an intents UL
+    firsts = start[:-1][carries]
+    spans = rows_of[carries]
+    hidden_rows = (np.repeat(firsts - np.concatenate([[0], np.cumsum(spans)[:-1]]), spans)
+                   + np.arange(int(spans.sum()))) if len(firsts) else np.zeros(0, np.int64)
+    return UlBatch(np.asarray(index, np.int64), bad, start, ids, pos, it_rows, has_int,
+                   hidden_rows.astype(np.int64), hid)
+
+
 def decode_dl(data: bytes) -> DlPacket:
     msg = _unpack(data, KIND_DL, 6)
     t, rid, kind = _DL_HDR.unpack(_bin("header", msg[2], _DL_HDR.size))

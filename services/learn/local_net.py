@@ -36,6 +36,29 @@ class NetConfig:
     recurrent: bool = True  # False: the feed-forward ablation (the GRU replaced by a linear+tanh layer)
 
 
+def relu_convs(convs, x: torch.Tensor, conv_rows: int = 1) -> torch.Tensor:
+    """``relu(conv(..relu(conv(x))))`` through ``convs`` in order, with the batch padded by zero
+    samples to a multiple of ``conv_rows`` and cut back to ``x``'s rows after the last one.
+
+    Why: oneDNN (torch's CPU convolution) builds a primitive for every new input shape, 1-4 ms on
+    this host for these small layers, and keeps the recent ones cached. A cloud batch is the
+    agents it heard from, a different size almost every step, so without padding nearly every
+    call paid that build (measured: a 150-agent mirror GRU step 8.3 ms fresh, 3.5 ms cached).
+    Padded to a multiple of 16 a run sees at most N/16 shapes per layer. From two samples up
+    oneDNN convolves each sample on its own, so the real rows are the same bits as without
+    padding (tested in ``tests/test_cloud_context.py``); a single sample takes another kernel
+    (other bits), so a batch of one is left as it is (one shape, cached anyway). Only the
+    convolutions are padded: the linear layers after them run on the real rows (a GEMM's
+    result rows may depend on the batch size)."""
+    n = x.shape[0]
+    pad = (-n) % max(int(conv_rows), 1) if n > 1 else 0
+    if pad:
+        x = torch.cat([x, x.new_zeros((pad,) + tuple(x.shape[1:]))])
+    for conv in convs:
+        x = torch.relu(conv(x))
+    return x[:n] if pad else x
+
+
 class LocalNet(nn.Module):
     def __init__(self, cfg: NetConfig = NetConfig()):
         super().__init__()
@@ -55,10 +78,10 @@ class LocalNet(nn.Module):
         self.pi = nn.Linear(cfg.d_h, N_ACTIONS)
         self.v = nn.Linear(cfg.d_h, 1)
 
-    def encode(self, fov: torch.Tensor, goal_vec: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
-        x = torch.relu(self.conv1(fov))
-        x = torch.relu(self.conv2(x))
-        x = torch.relu(self.conv3(x))
+    def encode(self, fov: torch.Tensor, goal_vec: torch.Tensor, coords: torch.Tensor,
+               conv_rows: int = 1) -> torch.Tensor:
+        """``conv_rows``: run the convolutions on the batch padded to a multiple of it (:func:`relu_convs`)."""
+        x = relu_convs((self.conv1, self.conv2, self.conv3), fov, conv_rows)
         x = torch.cat([x.flatten(1), goal_vec, coords], dim=1)
         return torch.relu(self.fc(x))
 
@@ -67,9 +90,10 @@ class LocalNet(nn.Module):
             return self.gru(x, h)
         return torch.tanh(self.ff(x))
 
-    def step(self, fov, goal_vec, coords, h):
-        """One step for a batch of agents -> (logits (B,5), value (B,), h_t (B,d_h)). Unmasked."""
-        h = self.core(self.encode(fov, goal_vec, coords), h)
+    def step(self, fov, goal_vec, coords, h, conv_rows: int = 1):
+        """One step for a batch of agents -> (logits (B,5), value (B,), h_t (B,d_h)). Unmasked.
+        ``conv_rows``: see :meth:`encode` (the same results, bit for bit)."""
+        h = self.core(self.encode(fov, goal_vec, coords, conv_rows), h)
         return self.pi(h), self.v(h).squeeze(-1), h
 
     def unroll(self, fov, goal_vec, coords, h0, starts=None):
