@@ -87,11 +87,13 @@ def dl_packets(t: int, controller: CloudController, view: CloudView, peers_of: d
         return {int(a): packets.encode_dl(t, int(a), ids, actions=actions[ids]) for a, ids in zip(answer, rows)}
     # Logits quantize row by row (one scale per row), so every row a bundle carries is quantized
     # once and sliced into its packets: the same bytes as quantizing each bundle on its own.
-    used = np.unique(np.concatenate(rows))
+    flat = np.concatenate(rows)
+    used = np.unique(flat)
     q, s = packets.quantize_logits(logits[used])
     at = np.full(len(view.answer), -1, np.int64)
     at[used] = np.arange(len(used))
-    return {int(a): packets.encode_dl_quantized(t, int(a), ids, q[at[ids]], s[at[ids]]) for a, ids in zip(answer, rows)}
+    rows_q = at[flat]
+    return dict(zip(answer.tolist(), packets.encode_dl_quantized_batch(t, answer, rows, q[rows_q], s[rows_q])))
 
 
 def dl_batch(t: int, controller: CloudController, view: CloudView,

@@ -51,7 +51,7 @@ from services.radio.snr_field import SnrField
 
 from .context import ContextBuilder, ContextConfig, PerMap
 from .dl_alloc import DEFAULT_OMEGA, DlInputs, Priorities, dl_scores, event_score, gate_crops, refinement_kl
-from .mirror import CONV_ROWS, Mirror
+from .mirror import Mirror
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 # The mirror is the edge's own checkpoint (a file, not an import: cloud and edge share no code).
@@ -98,6 +98,7 @@ class Hybrid:
         self.local_path = os.environ.get("CDC_LOCAL_GRU_WEIGHTS") or str(LOCAL_WEIGHTS)
         self.radio = RadioConfig()
         self.last: dict | None = None  # the last plan's arrays (training reads them)
+        self._convs, self._frozen_for = None, None  # CloudNet's frozen convolutions (reset)
         self.times: list[tuple[float, float, float]] = []
 
     # ------------------------------------------------------------------ set-up
@@ -121,6 +122,10 @@ class Hybrid:
         if self.net.cfg.in_channels != len(self.builder.channels):
             raise ValueError(f"{self.name}: the checkpoint expects {self.net.cfg.in_channels} context channels, "
                              f"the context has {len(self.builder.channels)}")
+        # A checkpoint loaded here never trains: its convolutions run frozen (the same bits, ~2x
+        # faster); a network handed in (training) runs as it is, its weights may change.
+        if self.weights_path is not None and self._frozen_for is not self.net:
+            self._convs, self._frozen_for = self.net.frozen_convs(), self.net
         self.priorities = Priorities(self.n, self.builder.config.horizon,
                                      np.random.default_rng([int(seed), streams.CLOUD_PRIORITY]))
         self._zero = belief_channels(self.builder.channels)
@@ -160,7 +165,7 @@ class Hybrid:
         ctx, x = self.context(view)
         t1 = time.perf_counter()
         with torch.inference_mode():
-            out = self.net(torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(ctx.logits), conv_rows=CONV_ROWS)
+            out = self.net(torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(ctx.logits), convs=self._convs)
         delta = out.delta.numpy()
         t2 = time.perf_counter()
         res = np.zeros((self.n, 5), np.float32)

@@ -37,18 +37,12 @@ import numpy as np
 import torch
 
 from services.bus import packets
-from services.learn.local_net import N_ACTIONS, load_npz
+from services.learn.local_net import N_ACTIONS, frozen_convs, load_npz
 from services.mapf.conflicts import believed_unique
 from services.mapf.controller import CloudView, Observation
 from services.mapf.fields import FieldCache
 from services.mapf.grid import Grid
 from services.mapf.observe import PaddedMaps, observe_all
-
-
-# The convolutions of the cloud's batched forward passes run on the batch padded to a multiple of
-# this many agents: the same bits, and a handful of oneDNN primitive shapes instead of one new
-# shape (1-4 ms to build) per call (``services.learn.local_net.relu_convs``).
-CONV_ROWS = 16
 
 
 def _f32(x) -> torch.Tensor:
@@ -70,6 +64,9 @@ class Mirror:
         cfg = self.net.cfg
         self.d_h, self.fov, self.recurrent = int(cfg.d_h), int(cfg.fov), bool(cfg.recurrent)
         self._w_pi_l1 = self.net.pi.weight.abs().sum(dim=1).numpy().astype(np.float64)  # (5,)
+        # The convolutions frozen for inference (the same bits, ~2x faster at 200+ agents: the
+        # rollout's largest cost, local_net.frozen_convs); the mirror's weights never change.
+        self._convs = frozen_convs((self.net.conv1, self.net.conv2, self.net.conv3), 3, self.fov)
 
     # ------------------------------------------------------------------ heads
     def head(self, h: np.ndarray) -> np.ndarray:
@@ -107,7 +104,7 @@ class Mirror:
         if fov.ndim != 4 or fov.shape[1:] != (3, self.fov, self.fov):
             raise ValueError(f"fov: the checkpoint {self.path} expects (n, 3, {self.fov}, {self.fov}), got {fov.shape}")
         with torch.inference_mode():
-            lg, v, hn = self.net.step(_f32(fov), _f32(goal_vec), _f32(coords), _f32(h), conv_rows=CONV_ROWS)
+            lg, v, hn = self.net.step(_f32(fov), _f32(goal_vec), _f32(coords), _f32(h), convs=self._convs)
         return lg.numpy(), v.numpy(), hn.numpy()
 
 

@@ -354,25 +354,25 @@ def test_only_agents_near_an_answered_agent_are_steered_and_the_rest_still_carry
 
 
 @pytest.mark.parametrize("n", [1, 2, 7, 16, 33, 131, 250])
-def test_padded_convolutions_give_the_same_bits(n):
-    """The mirror's GRU step and CloudNet convolve the batch padded to a multiple of CONV_ROWS
-    (cached oneDNN primitives): every output row equals the unpadded pass bit for bit."""
+def test_frozen_convolutions_give_the_same_bits(n):
+    """The mirror's GRU step and CloudNet run their convolutions frozen for inference
+    (``local_net.frozen_convs``): every output equals the eager pass bit for bit."""
     from cloud_server.hybrid import WEIGHTS_DIR as CLOUD_WEIGHTS
-    from cloud_server.mirror import CONV_ROWS
     from services.learn import cloud_net
 
     torch.set_num_threads(1)
     rng = np.random.default_rng(n)
     m = Mirror(WEIGHTS_DIR / "local-gru.npz")
-    fov = torch.from_numpy((rng.random((n, 3, 7, 7)) < 0.3).astype(np.float32))
-    gv, co = (torch.from_numpy(rng.normal(size=(n, 2)).astype(np.float32)) for _ in range(2))
-    h = torch.from_numpy(rng.normal(size=(n, m.d_h)).astype(np.float32))
+    fov = (rng.random((n, 3, 7, 7)) < 0.3).astype(np.float32)
+    gv, co = (rng.normal(size=(n, 2)).astype(np.float32) for _ in range(2))
+    h = rng.normal(size=(n, m.d_h)).astype(np.float32)
     net = cloud_net.load_npz(str(CLOUD_WEIGHTS / "hybrid.npz")).eval()
     x = torch.from_numpy(rng.random((n, net.cfg.in_channels, 7, 7)).astype(np.float32))
     lg = torch.from_numpy(rng.normal(size=(n, 5)).astype(np.float32))
     with torch.inference_mode():
-        for a, b in zip(m.net.step(fov, gv, co, h), m.net.step(fov, gv, co, h, conv_rows=CONV_ROWS)):
-            assert a.shape == b.shape and torch.equal(a, b)
-        plain, padded = net(x, lg), net(x, lg, conv_rows=CONV_ROWS)
+        eager = m.net.step(*(torch.from_numpy(a) for a in (fov, gv, co, h)))
+        for a, b in zip(eager, m.step(fov, gv, co, h)):
+            assert tuple(a.shape) == b.shape and np.array_equal(a.numpy(), b)
+        plain, frozen = net(x, lg), net(x, lg, convs=net.frozen_convs())
         for f in ("delta", "value", "relief", "risk"):
-            assert torch.equal(getattr(plain, f), getattr(padded, f)), f
+            assert torch.equal(getattr(plain, f), getattr(frozen, f)), f

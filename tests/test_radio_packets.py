@@ -324,3 +324,31 @@ def test_belief_update_equals_the_packet_by_packet_rule(seed, with_hidden):
         assert sorted(fast.peers) == sorted(ref.peers)
         for k in ref.peers:
             assert np.array_equal(fast.peers[k], ref.peers[k])
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(0, 20))
+def test_dl_batch_encode_equals_encode_dl_quantized_packet_by_packet(seed, n):
+    rng = np.random.default_rng(seed)
+    receivers = rng.choice(60000, size=n, replace=False)
+    bundles = [np.concatenate([[r], rng.choice(60000, size=rng.integers(0, 9), replace=False)]) for r in receivers]
+    rows = [rng.normal(0, 3, size=(len(b), 5)).astype(np.float32) for b in bundles]
+    q, s = packets.quantize_logits(np.concatenate(rows) if n else np.zeros((0, 5), np.float32))
+    got = packets.encode_dl_quantized_batch(7, receivers, bundles, q, s)
+    o = 0
+    assert len(got) == n
+    for r, b, data in zip(receivers, bundles, got):
+        assert data == packets.encode_dl_quantized(7, r, b, q[o:o + len(b)], s[o:o + len(b)])
+        o += len(b)
+
+
+def test_dl_batch_encode_bad_input():
+    q, s = packets.quantize_logits(np.zeros((3, 5), np.float32))
+    with pytest.raises(WireError, match="quantized rows"):
+        packets.encode_dl_quantized_batch(0, [1, 2], [[1], [2]], q, s)
+    with pytest.raises(WireError, match="bundles"):
+        packets.encode_dl_quantized_batch(0, [1], [[1], [2, 3]], q, s)
+    with pytest.raises(WireError, match="receiver_id"):
+        packets.encode_dl_quantized_batch(0, [70000], [[1, 2, 3]], q, s)
+    with pytest.raises(WireError, match="agent_ids"):
+        packets.encode_dl_quantized_batch(0, [1], [[1, 2, 70000]], q, s)

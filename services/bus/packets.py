@@ -256,6 +256,35 @@ def encode_dl_quantized(t: int, receiver_id: int, agent_ids, q: np.ndarray, scal
     return _pack_dl(t, rid, ids, PAYLOAD_LOGITS, q.tobytes(), scale.astype("<f4").tobytes())
 
 
+def encode_dl_quantized_batch(t: int, receivers, bundles, q: np.ndarray, scale: np.ndarray) -> list[bytes]:
+    """Logits DL packets of many receivers at once: packet j is for ``receivers[j]`` and carries
+    the agents ``bundles[j]``; ``q`` (R, 5) int8 and ``scale`` (R,) are the rows of every bundle
+    in turn (R = the bundles' total length), quantized by :func:`quantize_logits`. The same bytes
+    as :func:`encode_dl_quantized` packet by packet (tested), with the checks and the byte
+    conversions done once for the whole step instead of per packet."""
+    t = _check_uint("t", t, _U32_MAX)
+    rids = [_check_uint("receiver_id", r, _U16_MAX) for r in receivers]
+    if len(bundles) != len(rids):
+        raise WireError(f"bundles: {len(bundles)} for {len(rids)} receivers")
+    if not rids:
+        return []
+    lens = [len(b) for b in bundles]
+    ids = _u16_array("agent_ids", np.concatenate([np.asarray(b, np.int64).ravel() for b in bundles]))
+    q, scale = np.asarray(q), np.asarray(scale)
+    if q.dtype != np.int8 or q.shape != (len(ids), N_ACTIONS) or scale.shape != (len(ids),):
+        raise WireError(f"logits: quantized rows must be ({len(ids)}, {N_ACTIONS}) int8 with ({len(ids)},) scales")
+    ids_b, q_b, s_b = ids.tobytes(), q.tobytes(), scale.astype("<f4").tobytes()
+    out = []
+    o = 0
+    for rid, k in zip(rids, lens):
+        hdr = _DL_HDR.pack(t, rid, PAYLOAD_LOGITS)
+        out.append(msgpack.packb([VERSION, KIND_DL, hdr, ids_b[2 * o:2 * (o + k)],
+                                  q_b[N_ACTIONS * o:N_ACTIONS * (o + k)], s_b[4 * o:4 * (o + k)]],
+                                 use_bin_type=True))
+        o += k
+    return out
+
+
 def _pack_dl(t: int, rid: int, ids: np.ndarray, kind: int, payload: bytes, sb: bytes | None) -> bytes:
     hdr = _DL_HDR.pack(t, rid, kind)
     return msgpack.packb([VERSION, KIND_DL, hdr, ids.tobytes(), payload, sb], use_bin_type=True)

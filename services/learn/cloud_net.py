@@ -58,7 +58,7 @@ import torch
 from torch import nn
 
 from . import npz
-from .local_net import relu_convs
+from .local_net import frozen_convs
 
 N_ACTIONS = 5
 N_EVENTS = 4  # vertex, edge, wall, wait (cloud_server.events.EVENTS)
@@ -134,9 +134,14 @@ class Encoder(nn.Module):
         self.conv3 = nn.Conv2d(c2, c3, 3)
         self.fc = nn.Linear(c3 * (crop - 4) ** 2 + extra, fc)
 
-    def forward(self, x: torch.Tensor, extra: torch.Tensor | None = None, conv_rows: int = 1) -> torch.Tensor:
-        """``conv_rows``: convolve the batch padded to a multiple of it (``local_net.relu_convs``)."""
-        x = relu_convs((self.conv1, self.conv2, self.conv3), x, conv_rows).flatten(1)
+    def forward(self, x: torch.Tensor, extra: torch.Tensor | None = None, convs=None) -> torch.Tensor:
+        """``convs``: a callable standing in for the three ReLU convolutions (``local_net.frozen_convs``)."""
+        if convs is None:
+            x = torch.relu(self.conv1(x))
+            x = torch.relu(self.conv2(x))
+            x = torch.relu(self.conv3(x)).flatten(1)
+        else:
+            x = convs(x).flatten(1)
         if extra is not None:
             x = torch.cat([x, extra], dim=1)
         return torch.relu(self.fc(x))
@@ -177,19 +182,27 @@ class CloudNet(nn.Module):
         if tuple(logits.shape) != (x.shape[0], N_ACTIONS):
             raise ValueError(f"logits: expected ({x.shape[0]}, {N_ACTIONS}), got {tuple(logits.shape)}")
 
-    def forward(self, x: torch.Tensor, logits: torch.Tensor, conv_rows: int = 1) -> CloudOut:
+    def frozen_convs(self) -> tuple:
+        """Inference-only conv stacks of Enc-1, Enc-2, Enc-3 for :meth:`forward`'s ``convs``
+        (``local_net.frozen_convs``: the same bits, ~2x faster at a cloud's batch sizes; they
+        keep the weights as they are now, so only for a network that no longer trains)."""
+        k = self.cfg.crop
+        return tuple(frozen_convs((e.conv1, e.conv2, e.conv3), e.conv1.in_channels, k)
+                     for e in (self.enc1, self.enc2, self.enc3))
+
+    def forward(self, x: torch.Tensor, logits: torch.Tensor, convs: tuple | None = None) -> CloudOut:
         """``x`` (B, C, k, k) fused crops, ``logits`` (B, 5) mirrored local logits (unmasked).
-        ``conv_rows``: the encoders convolve the batch padded to a multiple of it (inference; the
-        same results bit for bit, ``local_net.relu_convs``)."""
+        ``convs``: :meth:`frozen_convs` (inference)."""
+        c1, c2, c3 = convs if convs is not None else (None, None, None)
         self._check(x, logits)
         lc = logits.detach()
         lc = lc - lc.mean(dim=1, keepdim=True)
-        h_pre = self.enc1(x, lc, conv_rows)
+        h_pre = self.enc1(x, lc, c1)
         delta = self.actor2(torch.relu(self.actor1(h_pre)))
         value = self.value_head(h_pre).squeeze(-1)
         xb = x[:, self._relief_slice] if self._relief_slice is not None else x.index_select(1, self._relief_idx)
-        z_rel = self.relief_head(self.enc2(xb, lc, conv_rows))
-        z_risk = self.risk_head(self.enc3(x, None, conv_rows))
+        z_rel = self.relief_head(self.enc2(xb, lc, c2))
+        z_risk = self.risk_head(self.enc3(x, None, c3))
         return CloudOut(delta, value, torch.sigmoid(z_rel), torch.sigmoid(z_risk), z_rel, z_risk)
 
 

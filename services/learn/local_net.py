@@ -36,27 +36,27 @@ class NetConfig:
     recurrent: bool = True  # False: the feed-forward ablation (the GRU replaced by a linear+tanh layer)
 
 
-def relu_convs(convs, x: torch.Tensor, conv_rows: int = 1) -> torch.Tensor:
-    """``relu(conv(..relu(conv(x))))`` through ``convs`` in order, with the batch padded by zero
-    samples to a multiple of ``conv_rows`` and cut back to ``x``'s rows after the last one.
+def frozen_convs(convs, in_channels: int, size: int):
+    """An inference-only stand-in for ``relu(conv(..relu(conv(x))))`` through ``convs`` in order:
+    traced, frozen and optimized by ``torch.jit`` (oneDNN convolutions with prepacked weights,
+    the activations kept in oneDNN's blocked layout from layer to layer, the ReLUs in place).
 
-    Why: oneDNN (torch's CPU convolution) builds a primitive for every new input shape, 1-4 ms on
-    this host for these small layers, and keeps the recent ones cached. A cloud batch is the
-    agents it heard from, a different size almost every step, so without padding nearly every
-    call paid that build (measured: a 150-agent mirror GRU step 8.3 ms fresh, 3.5 ms cached).
-    Padded to a multiple of 16 a run sees at most N/16 shapes per layer. From two samples up
-    oneDNN convolves each sample on its own, so the real rows are the same bits as without
-    padding (tested in ``tests/test_cloud_context.py``); a single sample takes another kernel
-    (other bits), so a batch of one is left as it is (one shape, cached anyway). Only the
-    convolutions are padded: the linear layers after them run on the real rows (a GEMM's
-    result rows may depend on the batch size)."""
-    n = x.shape[0]
-    pad = (-n) % max(int(conv_rows), 1) if n > 1 else 0
-    if pad:
-        x = torch.cat([x, x.new_zeros((pad,) + tuple(x.shape[1:]))])
-    for conv in convs:
-        x = torch.relu(conv(x))
-    return x[:n] if pad else x
+    Why: measured on this host for the mirror's three layers at 200-256 agents, 1.3-1.6 ms
+    against 3.2-3.8 ms eager; from two samples up the result is the eager layers' bits (tested
+    in ``tests/test_cloud_context.py``). A single sample takes another oneDNN kernel eagerly
+    (other bits), so a batch of one goes through the eager layers. The copy holds the weights
+    as they are now: for a network that no longer trains (the cloud loads it from a file)."""
+    layers = []
+    for c in convs:
+        layers += [c, nn.ReLU()]
+    seq = nn.Sequential(*layers).eval()
+    with torch.no_grad():
+        frozen = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(
+            seq, torch.zeros(2, in_channels, size, size))))
+
+    def run(x: torch.Tensor) -> torch.Tensor:
+        return frozen(x) if x.shape[0] > 1 else seq(x)
+    return run
 
 
 class LocalNet(nn.Module):
@@ -78,10 +78,14 @@ class LocalNet(nn.Module):
         self.pi = nn.Linear(cfg.d_h, N_ACTIONS)
         self.v = nn.Linear(cfg.d_h, 1)
 
-    def encode(self, fov: torch.Tensor, goal_vec: torch.Tensor, coords: torch.Tensor,
-               conv_rows: int = 1) -> torch.Tensor:
-        """``conv_rows``: run the convolutions on the batch padded to a multiple of it (:func:`relu_convs`)."""
-        x = relu_convs((self.conv1, self.conv2, self.conv3), fov, conv_rows)
+    def encode(self, fov: torch.Tensor, goal_vec: torch.Tensor, coords: torch.Tensor, convs=None) -> torch.Tensor:
+        """``convs``: a callable standing in for the three ReLU convolutions (``frozen_convs``)."""
+        if convs is None:
+            x = torch.relu(self.conv1(fov))
+            x = torch.relu(self.conv2(x))
+            x = torch.relu(self.conv3(x))
+        else:
+            x = convs(fov)
         x = torch.cat([x.flatten(1), goal_vec, coords], dim=1)
         return torch.relu(self.fc(x))
 
@@ -90,10 +94,10 @@ class LocalNet(nn.Module):
             return self.gru(x, h)
         return torch.tanh(self.ff(x))
 
-    def step(self, fov, goal_vec, coords, h, conv_rows: int = 1):
+    def step(self, fov, goal_vec, coords, h, convs=None):
         """One step for a batch of agents -> (logits (B,5), value (B,), h_t (B,d_h)). Unmasked.
-        ``conv_rows``: see :meth:`encode` (the same results, bit for bit)."""
-        h = self.core(self.encode(fov, goal_vec, coords, conv_rows), h)
+        ``convs``: see :meth:`encode`."""
+        h = self.core(self.encode(fov, goal_vec, coords, convs), h)
         return self.pi(h), self.v(h).squeeze(-1), h
 
     def unroll(self, fov, goal_vec, coords, h0, starts=None):
