@@ -14,6 +14,7 @@ forward pass there must equal :meth:`LocalNet.step` to 1e-5 (tested).
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -45,14 +46,20 @@ def frozen_convs(convs, in_channels: int, size: int):
     against 3.2-3.8 ms eager; from two samples up the result is the eager layers' bits (tested
     in ``tests/test_cloud_context.py``). A single sample takes another oneDNN kernel eagerly
     (other bits), so a batch of one goes through the eager layers. The copy holds the weights
-    as they are now: for a network that no longer trains (the cloud loads it from a file)."""
+    as they are now: for a network that no longer trains (the cloud loads it from a file).
+    ``torch.jit.trace`` is deprecated in torch 2.13 (its warning is silenced here); where
+    tracing fails the eager layers run (the same bits, the old speed)."""
     layers = []
     for c in convs:
         layers += [c, nn.ReLU()]
     seq = nn.Sequential(*layers).eval()
-    with torch.no_grad():
-        frozen = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(
-            seq, torch.zeros(2, in_channels, size, size))))
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            frozen = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(
+                seq, torch.zeros(2, in_channels, size, size))))
+    except (AttributeError, RuntimeError):
+        return seq
 
     def run(x: torch.Tensor) -> torch.Tensor:
         return frozen(x) if x.shape[0] > 1 else seq(x)
