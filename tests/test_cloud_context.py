@@ -354,9 +354,11 @@ def test_only_agents_near_an_answered_agent_are_steered_and_the_rest_still_carry
 
 
 @pytest.mark.parametrize("n", [1, 2, 7, 16, 33, 131, 250])
-def test_frozen_convolutions_give_the_same_bits(n):
+def test_frozen_convolutions_equal_the_eager_pass(n):
     """The mirror's GRU step and CloudNet run their convolutions frozen for inference
-    (``local_net.frozen_convs``): every output equals the eager pass bit for bit."""
+    (``local_net.frozen_convs``): every output equals the eager pass. Bit for bit on the machine
+    it was written on; compared within 1e-5 because another CPU's oneDNN may pick another kernel
+    for the frozen graph (a different summation order, differences of a few ulps)."""
     from cloud_server.hybrid import WEIGHTS_DIR as CLOUD_WEIGHTS
     from services.learn import cloud_net
 
@@ -372,7 +374,9 @@ def test_frozen_convolutions_give_the_same_bits(n):
     with torch.inference_mode():
         eager = m.net.step(*(torch.from_numpy(a) for a in (fov, gv, co, h)))
         for a, b in zip(eager, m.step(fov, gv, co, h)):
-            assert tuple(a.shape) == b.shape and np.array_equal(a.numpy(), b)
+            assert tuple(a.shape) == b.shape
+            np.testing.assert_allclose(b, a.numpy(), rtol=0, atol=1e-5)
         plain, frozen = net(x, lg), net(x, lg, convs=net.frozen_convs())
         for f in ("delta", "value", "relief", "risk"):
-            assert torch.equal(getattr(plain, f), getattr(frozen, f)), f
+            np.testing.assert_allclose(getattr(frozen, f).numpy(), getattr(plain, f).numpy(), rtol=0, atol=1e-5,
+                                       err_msg=f)
