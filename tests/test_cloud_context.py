@@ -351,3 +351,32 @@ def test_only_agents_near_an_answered_agent_are_steered_and_the_rest_still_carry
     # differed by <= 1.1e-8 on an AVX-512 EPYC). Crop values are probabilities and 0/1 maps, so
     # 1e-6 is far below any difference a far agent could make (a whole cell's mass).
     np.testing.assert_allclose(ctx.x[0], full.x[i0], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 16, 33, 131, 250])
+def test_frozen_convolutions_equal_the_eager_pass(n):
+    """The mirror's GRU step and CloudNet run their convolutions frozen for inference
+    (``local_net.frozen_convs``): every output equals the eager pass. Bit for bit on the machine
+    it was written on; compared within 1e-5 because another CPU's oneDNN may pick another kernel
+    for the frozen graph (a different summation order, differences of a few ulps)."""
+    from cloud_server.hybrid import WEIGHTS_DIR as CLOUD_WEIGHTS
+    from services.learn import cloud_net
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(n)
+    m = Mirror(WEIGHTS_DIR / "local-gru.npz")
+    fov = (rng.random((n, 3, 7, 7)) < 0.3).astype(np.float32)
+    gv, co = (rng.normal(size=(n, 2)).astype(np.float32) for _ in range(2))
+    h = rng.normal(size=(n, m.d_h)).astype(np.float32)
+    net = cloud_net.load_npz(str(CLOUD_WEIGHTS / "hybrid.npz")).eval()
+    x = torch.from_numpy(rng.random((n, net.cfg.in_channels, 7, 7)).astype(np.float32))
+    lg = torch.from_numpy(rng.normal(size=(n, 5)).astype(np.float32))
+    with torch.inference_mode():
+        eager = m.net.step(*(torch.from_numpy(a) for a in (fov, gv, co, h)))
+        for a, b in zip(eager, m.step(fov, gv, co, h)):
+            assert tuple(a.shape) == b.shape
+            np.testing.assert_allclose(b, a.numpy(), rtol=0, atol=1e-5)
+        plain, frozen = net(x, lg), net(x, lg, convs=net.frozen_convs())
+        for f in ("delta", "value", "relief", "risk"):
+            np.testing.assert_allclose(getattr(frozen, f).numpy(), getattr(plain, f).numpy(), rtol=0, atol=1e-5,
+                                       err_msg=f)

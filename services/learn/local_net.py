@@ -14,6 +14,7 @@ forward pass there must equal :meth:`LocalNet.step` to 1e-5 (tested).
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -36,6 +37,35 @@ class NetConfig:
     recurrent: bool = True  # False: the feed-forward ablation (the GRU replaced by a linear+tanh layer)
 
 
+def frozen_convs(convs, in_channels: int, size: int):
+    """An inference-only stand-in for ``relu(conv(..relu(conv(x))))`` through ``convs`` in order:
+    traced, frozen and optimized by ``torch.jit`` (oneDNN convolutions with prepacked weights,
+    the activations kept in oneDNN's blocked layout from layer to layer, the ReLUs in place).
+
+    Why: measured on this host for the mirror's three layers at 200-256 agents, 1.3-1.6 ms
+    against 3.2-3.8 ms eager; from two samples up the result is the eager layers' bits (tested
+    in ``tests/test_cloud_context.py``). A single sample takes another oneDNN kernel eagerly
+    (other bits), so a batch of one goes through the eager layers. The copy holds the weights
+    as they are now: for a network that no longer trains (the cloud loads it from a file).
+    ``torch.jit.trace`` is deprecated in torch 2.13 (its warning is silenced here); where
+    tracing fails the eager layers run (the same bits, the old speed)."""
+    layers = []
+    for c in convs:
+        layers += [c, nn.ReLU()]
+    seq = nn.Sequential(*layers).eval()
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            frozen = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(
+                seq, torch.zeros(2, in_channels, size, size))))
+    except (AttributeError, RuntimeError):
+        return seq
+
+    def run(x: torch.Tensor) -> torch.Tensor:
+        return frozen(x) if x.shape[0] > 1 else seq(x)
+    return run
+
+
 class LocalNet(nn.Module):
     def __init__(self, cfg: NetConfig = NetConfig()):
         super().__init__()
@@ -55,10 +85,14 @@ class LocalNet(nn.Module):
         self.pi = nn.Linear(cfg.d_h, N_ACTIONS)
         self.v = nn.Linear(cfg.d_h, 1)
 
-    def encode(self, fov: torch.Tensor, goal_vec: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
-        x = torch.relu(self.conv1(fov))
-        x = torch.relu(self.conv2(x))
-        x = torch.relu(self.conv3(x))
+    def encode(self, fov: torch.Tensor, goal_vec: torch.Tensor, coords: torch.Tensor, convs=None) -> torch.Tensor:
+        """``convs``: a callable standing in for the three ReLU convolutions (``frozen_convs``)."""
+        if convs is None:
+            x = torch.relu(self.conv1(fov))
+            x = torch.relu(self.conv2(x))
+            x = torch.relu(self.conv3(x))
+        else:
+            x = convs(fov)
         x = torch.cat([x.flatten(1), goal_vec, coords], dim=1)
         return torch.relu(self.fc(x))
 
@@ -67,9 +101,10 @@ class LocalNet(nn.Module):
             return self.gru(x, h)
         return torch.tanh(self.ff(x))
 
-    def step(self, fov, goal_vec, coords, h):
-        """One step for a batch of agents -> (logits (B,5), value (B,), h_t (B,d_h)). Unmasked."""
-        h = self.core(self.encode(fov, goal_vec, coords), h)
+    def step(self, fov, goal_vec, coords, h, convs=None):
+        """One step for a batch of agents -> (logits (B,5), value (B,), h_t (B,d_h)). Unmasked.
+        ``convs``: see :meth:`encode`."""
+        h = self.core(self.encode(fov, goal_vec, coords, convs), h)
         return self.pi(h), self.v(h).squeeze(-1), h
 
     def unroll(self, fov, goal_vec, coords, h0, starts=None):
