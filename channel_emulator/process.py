@@ -31,6 +31,10 @@ def _idle(node: Node) -> dict:
             return {"steps": 0, "bad_messages": node.bad_messages}
 
 
+# The channel's late counters, reported per step beside its packet counts (``late``).
+LATE_COUNTERS = ("ul_late_steps", "cloud_late_steps", "grants_late_steps", "dilation_misses")
+
+
 def run_channel(node: Node, cfg, grid: Grid, timing: StepTiming, has_cloud: bool, hidden_dim: int = 0,
                 defer_dl: bool = False) -> dict:
     """``defer_dl``: the cloud ranks the DL candidates (its ``dltx`` carries ``scores``)."""
@@ -71,6 +75,7 @@ class ChannelLoop:
         self.stats = {"dilation_misses": 0, "steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0,
                       "cloud_late_steps": 0, "grants_late_steps": 0, "late_steps": [],
                       "exchanges": {"attempted": 0, "delivered": 0, "lost_fbl": 0, "lost_deadline": 0}}
+        self._reported = dict.fromkeys(LATE_COUNTERS, 0)  # the late counters as of the last step's metrics
 
     def run(self) -> dict:
         try:
@@ -265,8 +270,13 @@ class ChannelLoop:
         if counts["exchanges"]["lost_deadline"]:
             self.stats["late_steps"].append(t)
         g, o = self.core.step_record()
+        # The step's late counts travel with its metrics, so the run's deadline accounting stands
+        # even when the final report (sent once, at quit) does not reach the launcher.
+        late = {k: self.stats[k] - self._reported[k] for k in LATE_COUNTERS}
+        self._reported = {k: self.stats[k] for k in LATE_COUNTERS}
+        late["late_step"] = bool(self.stats["late_steps"]) and self.stats["late_steps"][-1] == t
         self.node.publish(self.keys.metrics, Kind.METRICS, t=t, source="channel", grants=g, outcomes=o,
-                          counts=counts["exchanges"])
+                          counts=counts["exchanges"], late=late)
         self.stats["steps"] += 1
 
 

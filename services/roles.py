@@ -54,6 +54,14 @@ def _lite(stats: dict) -> dict:
     return out
 
 
+def _as_percentiles(stats: dict, keys) -> dict:
+    """``stats`` with the sample lists under ``keys`` replaced by their percentiles (ms): a
+    1,000-step run's UL latencies are 64,000 samples, the report needs four numbers."""
+    from services.runner.summary import percentiles_ms
+
+    return {k: percentiles_ms(v) if k in keys and isinstance(v, list) else v for k, v in stats.items()}
+
+
 def run_world_role(config_path: str, endpoint: str, run_id: str, bus_config: str | None = None) -> None:
     from services.world.process import run_world
 
@@ -93,7 +101,7 @@ def run_channel_role(config_path: str, endpoint: str, run_id: str, bus_config: s
     try:
         stats = run_channel(node, cfg, grid, timing, spec.cloud is not None, hidden_dim, spec.allocates_dl)
     finally:
-        _finish(node, session, "channel", stats)
+        _finish(node, session, "channel", _as_percentiles(stats, ("ul_latency_s", "cloud_latency_s")))
 
 
 def run_cloud_role(config_path: str, endpoint: str, run_id: str, bus_config: str | None = None) -> None:

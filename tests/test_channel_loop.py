@@ -76,3 +76,47 @@ def test_a_ul_batch_after_the_ul_window_counts_as_attempts_lost_to_the_deadline(
     assert loop.stats["ul_late_steps"] == 1 and set(loop.stats["late_steps"]) == {0}
     _, outcomes = loop.core.step_record()
     assert outcomes["ul_lost_deadline"] == late_ids
+
+
+def test_late_counts_travel_per_step_and_stand_without_the_final_report():
+    """The channel's late counters go out with every step's metrics; a launcher that never gets
+    the channel's final report (sent once, at quit) rebuilds the same counters and late steps
+    from them (services.runner.service.channel_stats_from_steps)."""
+    from collections import deque
+    from types import SimpleNamespace
+
+    from channel_emulator.process import LATE_COUNTERS, ChannelLoop
+    from services.runner.service import _drain, channel_stats_from_steps
+
+    cfg = RunConfig(mode="service", map="gen:random:16x16:0.1:seed=2", agents=8, steps=2, seed=1, edge_processes=2,
+                    controller="pibt", rch=1.0, channel="ideal").validate()
+    grid, env = build_world(cfg)
+    node = FakeChannelNode({"edge/0", "edge/1"})
+    loop = ChannelLoop(node, cfg, grid, StepTiming(tpkt=0.1))
+    for step, into_step_s in ((0, 0.05), (1, 0.0)):  # step 0: state after the UL deadline; step 1: on time
+        now = time.time_ns()
+        loop.inbox.put(Kind.STATE, step, ({"t": step, "t0": now - int(into_step_s * 1e9), "pos": env.pos.copy()},
+                                          now))
+        t, t0, want = loop._state()
+        if step == 1:  # both edges send in time
+            for e in (0, 1):
+                loop.inbox.put(Kind.ULB, 1, ({"k": Kind.ULB, "t": 1, "edge": e, "packets": {}, "sent_ns": now},
+                                             time.time_ns()))
+        delivered, answer = loop._uplink(t, t0, want)
+        dl, scores = loop._cloud(t, t0, delivered, answer)
+        loop._downlink(t, want, dl, scores)
+    steps = [f for k, f in node.sent if k == Kind.METRICS]
+    assert [m["late"]["late_step"] for m in steps] == [True, False]
+    assert steps[0]["late"]["grants_late_steps"] == 1 and steps[1]["late"]["grants_late_steps"] == 0
+    for k in LATE_COUNTERS:
+        assert sum(m["late"][k] for m in steps) == loop.stats[k], k
+    # The launcher's side: the per-step messages drained, no final report among them
+    items = deque(("metrics", {"source": "channel", **m}, 0, "m") for m in steps)
+    launch = SimpleNamespace(metrics=None, node=SimpleNamespace(get=lambda timeout: items.popleft() if items else None))
+    finals: dict = {}
+    _drain(launch, finals, None, None, None, 0.0)
+    got = channel_stats_from_steps(finals)
+    assert "channel" not in finals
+    assert {k: got[k] for k in LATE_COUNTERS} == {k: loop.stats[k] for k in LATE_COUNTERS}
+    assert got["late_steps"] == sorted(set(loop.stats["late_steps"])) == [0]
+    assert {k: got["exchanges"][k] for k in loop.stats["exchanges"]} == loop.stats["exchanges"]  # the packet counts

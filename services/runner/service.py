@@ -336,6 +336,8 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
         while not want <= set(finals) and time.monotonic() < deadline:
             _drain(launch, finals, on_step, bar, recorder, timeout=0.1)
         finals["_missing"] = sorted(want - set(finals))
+        if "channel" not in finals and "_link_late" in finals:
+            finals["channel"] = {"stats": channel_stats_from_steps(finals), "from_steps": True}
         _emit_steps(finals, on_step, force=True)  # steps still waiting for the channel's counts
         from services.runner.timing_report import timing_report
 
@@ -430,6 +432,15 @@ def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
                 for k, v in counts.items():
                     if isinstance(v, (int, float)):
                         tot[k] = tot.get(k, 0) + v
+                late = msg.get("late")
+                if isinstance(late, dict):  # the step's late counts (channel_emulator.process.LATE_COUNTERS)
+                    acc = finals.setdefault("_link_late", {"late_steps": []})
+                    for k, v in late.items():
+                        if k == "late_step":
+                            if v:
+                                acc["late_steps"].append(int(msg["t"]))
+                        elif isinstance(v, (int, float)):
+                            acc[k] = acc.get(k, 0) + int(v)
                 if metrics is not None:
                     metrics.on_channel_counts(counts)
             elif src == "world":
@@ -446,6 +457,23 @@ def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
     return last
 
 
+def _latency(v) -> dict:
+    return v if isinstance(v, dict) else percentiles_ms(v)
+
+
+def channel_stats_from_steps(finals: dict) -> dict:
+    """The channel's counts rebuilt from its per-step metrics, for a run whose channel final
+    report never arrived (``missing_reports`` still names it): the packet counts, the late
+    counters and the late steps; its latency samples and CPU time are in the final report only."""
+    from channel_emulator.process import LATE_COUNTERS
+
+    late = finals.get("_link_late", {})
+    out = {k: int(late.get(k, 0)) for k in LATE_COUNTERS}
+    out["late_steps"] = sorted(set(late.get("late_steps", [])))
+    out["exchanges"] = dict(finals.get("_link_totals", {}))
+    return out
+
+
 def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: ServiceRun) -> dict:
     world = summary.pop("world")
     ch = finals.get("channel", {}).get("stats", {})
@@ -453,14 +481,17 @@ def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: ServiceRun) -> d
     packets = summary["packets"]
     # the channel's final report, or (if it never came) the sum of its per-step counts
     exchanges = ch.get("exchanges") if "channel" in finals else finals.get("_link_totals", {})
+    summary["channel_report"] = ("final" if "channel" in finals and not finals["channel"].get("from_steps")
+                                 else "per-step metrics" if "channel" in finals else "none")
     for k in ("attempted", "delivered", "lost_fbl", "lost_deadline"):
         packets[k] = int((exchanges or {}).get(k, 0))
     for link in ("ul", "dl", "n_per_rb", "blocklength"):
         if link in ch:
             packets[link] = ch[link]
     summary["latency"] = {
-        "ul": percentiles_ms(ch.get("ul_latency_s", [])),
-        "cloud": percentiles_ms(ch.get("cloud_latency_s", [])),
+        # the channel reports its latencies as percentiles (services.roles), older reports as samples
+        "ul": _latency(ch.get("ul_latency_s", [])),
+        "cloud": _latency(ch.get("cloud_latency_s", [])),
         "dl": percentiles_ms([x for k, f in finals.items() if k.startswith("edge/")
                               for x in f.get("stats", {}).get("dl_latency_s", [])]),
         "step": percentiles_ms(world["step_s"]),
