@@ -44,22 +44,17 @@ def _finish(node, session, source: str, stats: dict) -> None:
         session.close()
 
 
-def _lite(stats: dict) -> dict:
-    """Final report without per-step sample lists, except compact percentiles."""
-    from services.runner.summary import percentiles_ms
-
-    out = {}
-    for k, v in stats.items():
-        out[k] = v if k in ("dl_latency_s", "controller") else percentiles_ms(v) if isinstance(v, list) else v
-    return out
-
-
 def _as_percentiles(stats: dict, keys) -> dict:
     """``stats`` with the sample lists under ``keys`` replaced by their percentiles (ms): a
     1,000-step run's UL latencies are 64,000 samples, the report needs four numbers."""
     from services.runner.summary import percentiles_ms
 
     return {k: percentiles_ms(v) if k in keys and isinstance(v, list) else v for k, v in stats.items()}
+
+
+def _lite(stats: dict) -> dict:
+    """Final report without per-step sample lists, except compact percentiles."""
+    return _as_percentiles(stats, [k for k in stats if k not in ("dl_latency_s", "controller")])
 
 
 def run_world_role(config_path: str, endpoint: str, run_id: str, bus_config: str | None = None) -> None:

@@ -147,15 +147,20 @@ def quantize_logits(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return quantize_rows(y)
 
 
-def dequantize_rows(q: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """``q * s`` per row; a scale no encoder produces (not finite and > 0, or overflowing) is a
-    malformed message."""
+def _dequantize(q: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(``q * s`` per row, which rows are well formed): a scale no encoder produces (not finite
+    and > 0, or overflowing) marks its row malformed."""
     s = scale.astype(np.float32)
-    if not np.all(np.isfinite(s)) or np.any(s <= 0):
-        raise WireError("wire: bad quantization scale")
     with np.errstate(over="ignore", invalid="ignore"):
         out = (q.astype(np.float32) * s[:, None]).astype(np.float32)
-    if not np.all(np.isfinite(out)):
+        ok = np.isfinite(s) & (s > 0) & np.isfinite(out).all(axis=1)
+    return out, ok
+
+
+def dequantize_rows(q: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """``q * s`` per row; a malformed row (:func:`_dequantize`) makes the message malformed."""
+    out, ok = _dequantize(q, scale)
+    if not ok.all():
         raise WireError("wire: bad quantization scale")
     return out
 
@@ -232,36 +237,23 @@ def encode_dl(t: int, receiver_id: int, agent_ids, logits=None, actions=None) ->
         if lg.shape != (k, N_ACTIONS):
             raise WireError(f"logits: must be ({k}, {N_ACTIONS}), got {lg.shape}")
         q, s = quantize_logits(lg)
-        return _pack_dl(t, rid, ids, PAYLOAD_LOGITS, q.tobytes(), s.astype("<f4").tobytes())
+        return _pack_dl(t, rid, ids.tobytes(), PAYLOAD_LOGITS, q.tobytes(), s.astype("<f4").tobytes())
     else:
         ac = np.asarray(actions)
         if ac.shape != (k,):
             raise WireError(f"actions: must be ({k},), got {ac.shape}")
         if k and (not np.issubdtype(ac.dtype, np.integer) or ac.min() < 0 or ac.max() >= N_ACTIONS):
             raise WireError(f"actions: must be integers in [0, {N_ACTIONS - 1}]")
-        return _pack_dl(t, rid, ids, PAYLOAD_ACTIONS, ac.astype(np.uint8).tobytes(), None)
-
-
-def encode_dl_quantized(t: int, receiver_id: int, agent_ids, q: np.ndarray, scale: np.ndarray) -> bytes:
-    """A logits DL packet from rows already quantized by :func:`quantize_logits` (``q`` (k, 5)
-    int8, ``scale`` (k,) float32): the cloud quantizes every row once per step and slices them
-    into its bundles. The same bytes as ``encode_dl(t, r, ids, logits=...)`` of those rows."""
-    t = _check_uint("t", t, _U32_MAX)
-    rid = _check_uint("receiver_id", receiver_id, _U16_MAX)
-    ids = _u16_array("agent_ids", np.asarray(agent_ids, dtype=np.int64).ravel())
-    k = ids.shape[0]
-    q, scale = np.asarray(q), np.asarray(scale)
-    if q.dtype != np.int8 or q.shape != (k, N_ACTIONS) or scale.shape != (k,):
-        raise WireError(f"logits: quantized rows must be ({k}, {N_ACTIONS}) int8 with ({k},) scales")
-    return _pack_dl(t, rid, ids, PAYLOAD_LOGITS, q.tobytes(), scale.astype("<f4").tobytes())
+        return _pack_dl(t, rid, ids.tobytes(), PAYLOAD_ACTIONS, ac.astype(np.uint8).tobytes(), None)
 
 
 def encode_dl_quantized_batch(t: int, receivers, bundles, q: np.ndarray, scale: np.ndarray) -> list[bytes]:
     """Logits DL packets of many receivers at once: packet j is for ``receivers[j]`` and carries
     the agents ``bundles[j]``; ``q`` (R, 5) int8 and ``scale`` (R,) are the rows of every bundle
-    in turn (R = the bundles' total length), quantized by :func:`quantize_logits`. The same bytes
-    as :func:`encode_dl_quantized` packet by packet (tested), with the checks and the byte
-    conversions done once for the whole step instead of per packet."""
+    in turn (R = the bundles' total length), quantized by :func:`quantize_logits`: the cloud
+    quantizes every row once per step. The same bytes as ``encode_dl(t, r, ids, logits=...)`` of
+    those rows packet by packet (tested), with the checks and the byte conversions done once for
+    the whole step instead of per packet."""
     t = _check_uint("t", t, _U32_MAX)
     rids = [_check_uint("receiver_id", r, _U16_MAX) for r in receivers]
     if len(bundles) != len(rids):
@@ -277,17 +269,15 @@ def encode_dl_quantized_batch(t: int, receivers, bundles, q: np.ndarray, scale: 
     out = []
     o = 0
     for rid, k in zip(rids, lens):
-        hdr = _DL_HDR.pack(t, rid, PAYLOAD_LOGITS)
-        out.append(msgpack.packb([VERSION, KIND_DL, hdr, ids_b[2 * o:2 * (o + k)],
-                                  q_b[N_ACTIONS * o:N_ACTIONS * (o + k)], s_b[4 * o:4 * (o + k)]],
-                                 use_bin_type=True))
+        out.append(_pack_dl(t, rid, ids_b[2 * o:2 * (o + k)], PAYLOAD_LOGITS, q_b[N_ACTIONS * o:N_ACTIONS * (o + k)],
+                            s_b[4 * o:4 * (o + k)]))
         o += k
     return out
 
 
-def _pack_dl(t: int, rid: int, ids: np.ndarray, kind: int, payload: bytes, sb: bytes | None) -> bytes:
+def _pack_dl(t: int, rid: int, ids_b: bytes, kind: int, payload: bytes, sb: bytes | None) -> bytes:
     hdr = _DL_HDR.pack(t, rid, kind)
-    return msgpack.packb([VERSION, KIND_DL, hdr, ids.tobytes(), payload, sb], use_bin_type=True)
+    return msgpack.packb([VERSION, KIND_DL, hdr, ids_b, payload, sb], use_bin_type=True)
 
 
 def _unpack(data: bytes, kind: int, n_fields: int | tuple[int, ...]) -> list:
@@ -317,26 +307,33 @@ def _bin(name: str, v, size: int | None = None) -> bytes:
     return v
 
 
-def decode_ul(data: bytes) -> UlPacket:
+def _ul_fields(data: bytes):
+    """A UL packet's checked fields, not yet converted: (t, d_h, k rows, ids bytes, pos bytes,
+    intents (k,) or None, hidden int8 bytes or None, scale bytes or None). Its hidden payload has
+    one row per agent, or the sender's row alone in an intents UL."""
     msg = _unpack(data, KIND_UL, (7, 8))
-    hdr = _bin("header", msg[2], _UL_HDR.size)
-    t, d_h = _UL_HDR.unpack(hdr)
+    t, d_h = _UL_HDR.unpack(_bin("header", msg[2], _UL_HDR.size))
     ids_b = _bin("ids", msg[3])
     if len(ids_b) % 2 or len(ids_b) == 0:
         raise WireError("wire: field ids has a bad length")
     k = len(ids_b) // 2
-    ids = np.frombuffer(ids_b, dtype="<u2").astype(np.int64)
-    pos = np.frombuffer(_bin("pos", msg[4], 4 * k), dtype="<u2").astype(np.int64).reshape(k, 2)
+    pos_b = _bin("pos", msg[4], 4 * k)
     intents = unpack_intents(_bin("intents", msg[7]), k) if len(msg) == 8 else None
     rows = k if intents is None else 1
     if d_h == 0:
         if msg[5] is not None or msg[6] is not None:
             raise WireError("wire: hidden payload present with d_h = 0")
-        hidden = None
-    else:
-        q = np.frombuffer(_bin("hidden", msg[5], rows * d_h), dtype=np.int8).reshape(rows, d_h)
-        s = np.frombuffer(_bin("scales", msg[6], 4 * rows), dtype="<f4")
-        hidden = dequantize_rows(q, s)
+        return t, d_h, k, ids_b, pos_b, intents, None, None
+    return t, d_h, k, ids_b, pos_b, intents, _bin("hidden", msg[5], rows * d_h), _bin("scales", msg[6], 4 * rows)
+
+
+def decode_ul(data: bytes) -> UlPacket:
+    t, d_h, k, ids_b, pos_b, intents, q_b, s_b = _ul_fields(data)
+    ids = np.frombuffer(ids_b, dtype="<u2").astype(np.int64)
+    pos = np.frombuffer(pos_b, dtype="<u2").astype(np.int64).reshape(k, 2)
+    hidden = None
+    if q_b is not None:
+        hidden = dequantize_rows(np.frombuffer(q_b, dtype=np.int8).reshape(-1, d_h), np.frombuffer(s_b, dtype="<f4"))
     return UlPacket(int(t), int(ids[0]), pos[0].copy(), ids[1:].copy(), pos[1:].copy(), hidden, intents)
 
 
@@ -368,24 +365,10 @@ def decode_ul_batch(datas, d_h: int) -> UlBatch:
     bad = 0
     for i, data in enumerate(datas):
         try:
-            msg = _unpack(data, KIND_UL, (7, 8))
-            t, dh = _UL_HDR.unpack(_bin("header", msg[2], _UL_HDR.size))
-            ib = _bin("ids", msg[3])
-            if len(ib) % 2 or len(ib) == 0:
-                raise WireError("wire: field ids has a bad length")
-            k = len(ib) // 2
-            pb = _bin("pos", msg[4], 4 * k)
-            it = unpack_intents(_bin("intents", msg[7]), k) if len(msg) == 8 else None
-            rows = k if it is None else 1
-            if dh == 0:
-                if msg[5] is not None or msg[6] is not None:
-                    raise WireError("wire: hidden payload present with d_h = 0")
+            _, dh, k, ib, pb, it, qb, sb = _ul_fields(data)
+            if qb is not None and dh != d_h:  # checked as decode_ul would, not kept
+                dequantize_rows(np.frombuffer(qb, np.int8).reshape(-1, dh), np.frombuffer(sb, "<f4"))
                 qb = sb = None
-            else:
-                qb, sb = _bin("hidden", msg[5], rows * dh), _bin("scales", msg[6], 4 * rows)
-                if dh != d_h:  # checked as decode_ul would, not kept
-                    dequantize_rows(np.frombuffer(qb, np.int8).reshape(rows, dh), np.frombuffer(sb, "<f4"))
-                    qb = sb = None
         except WireError:
             bad += 1
             continue
@@ -405,10 +388,7 @@ def decode_ul_batch(datas, d_h: int) -> UlBatch:
     hid = np.zeros((0, d_h), np.float32)
     if carries.any():
         q = np.frombuffer(b"".join(b for b in q_b if b is not None), np.int8).reshape(-1, d_h)
-        sc = np.frombuffer(b"".join(b for b in s_b if b is not None), "<f4").astype(np.float32)
-        with np.errstate(over="ignore", invalid="ignore"):
-            hid = (q.astype(np.float32) * sc[:, None]).astype(np.float32)
-        row_ok = np.isfinite(sc) & (sc > 0) & np.isfinite(hid).all(axis=1)
+        hid, row_ok = _dequantize(q, np.frombuffer(b"".join(b for b in s_b if b is not None), "<f4"))
         if not row_ok.all():  # the packets decode_ul would refuse ("bad quantization scale")
             owner = np.repeat(np.flatnonzero(carries), rows_of[carries])
             keep[owner[~row_ok]] = False
