@@ -22,6 +22,23 @@ def test_every_registered_controller_resolves(name):
         cls = spec.cloud_class()
         assert isinstance(cls, type) and callable(cls.plan), name
         assert spec.cloud_mode == cls.mode in ("override", "residual")
+        # the traits the table states (so the launcher and the channel import no cloud module)
+        # are the class's own
+        assert set(spec.cloud_traits) == {"mode", "allocates", "reads_sender_hidden"}, name
+        for trait, value in spec.cloud_traits.items():
+            assert value == getattr(cls, trait, False), (name, trait)
+
+
+def test_reading_hybrids_traits_imports_no_torch():
+    """The launcher and the channel read cloud_mode / allocates_dl / reads_sender_hidden; for hybrid
+    that once imported cloud_server.hybrid, hence torch (2-3 s of CPU in each process)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from services.runner.controllers import CONTROLLERS as C; "
+            "s = C['hybrid']; print(s.cloud_mode, s.allocates_dl, s.reads_sender_hidden, 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["residual", "True", "False", "False"]
 
 
 def test_registry_offers_every_entry():

@@ -65,6 +65,11 @@ class ControllerSpec:
     # read from the cloud class: validating a config never imports a cloud module (torch, numba).
     default_ul_content: str = "paper"
     radio_defaults: Mapping = field(default_factory=dict)
+    # The cloud class's attributes that the launcher and the channel read ("mode", "allocates",
+    # "reads_sender_hidden"), stated in the table so that those processes need not import the cloud
+    # module (hybrid's pulls in torch: 2-3 s of CPU per process at the start of a service run). A
+    # trait not stated is read from the class; tests/test_registry.py holds stated == the class's.
+    cloud_traits: Mapping = field(default_factory=dict)
 
     def make_edge(self):
         return self.edge()
@@ -84,11 +89,17 @@ class ControllerSpec:
             ctl.configure(run)
         return ctl
 
+    def cloud_trait(self, name: str, default=None):
+        """The cloud class's attribute ``name``: as the table states it, else read from the class."""
+        if name in self.cloud_traits:
+            return self.cloud_traits[name]
+        return getattr(self.cloud_class(), name, default)
+
     @property
     def cloud_mode(self) -> str:
         """How an edge applies the DL: the cloud class's ``mode`` ("override" | "residual"), or
         "none" without a cloud side."""
-        return "none" if self.cloud is None else self.cloud_class().mode
+        return "none" if self.cloud is None else self.cloud_trait("mode")
 
     @property
     def edge_ref(self) -> str:
@@ -99,12 +110,12 @@ class ControllerSpec:
     def reads_sender_hidden(self) -> bool:
         """Under ``ul_content="intents"`` the UL carries the sender's own h_t only for a cloud
         class that reads it (its ``reads_sender_hidden``)."""
-        return self.cloud is not None and bool(getattr(self.cloud_class(), "reads_sender_hidden", False))
+        return self.cloud is not None and bool(self.cloud_trait("reads_sender_hidden", False))
 
     @property
     def allocates_dl(self) -> bool:
         """The cloud side ranks the DL candidates itself (the channel then defers its DL grant)."""
-        return self.cloud is not None and bool(getattr(self.cloud_class(), "allocates", False))
+        return self.cloud is not None and bool(self.cloud_trait("allocates", False))
 
 
 # The cloud classes, each imported when first asked for (numba, torch: see the module docstring).
@@ -132,10 +143,16 @@ def _hybrid() -> type:
     return Hybrid
 
 
-def _plan_defaults() -> dict:
+def _plan_defaults(allocates: bool = True) -> dict:
     """What every hybrid-plan variant ships with: intent ULs and a DL budget that binds,
     C_DL = min(K_o, round(dl_share N)) (a fresh dict per spec: no spec shares another's)."""
-    return {"default_ul_content": "intents", "radio_defaults": {"dl_budget": "binding"}}
+    return {"default_ul_content": "intents", "radio_defaults": {"dl_budget": "binding"},
+            "cloud_traits": _traits("override", allocates)}
+
+
+def _traits(mode: str, allocates: bool = False) -> dict:
+    """The cloud traits of a built-in controller (none of the project's reads the sender's h_t)."""
+    return {"mode": mode, "allocates": allocates, "reads_sender_hidden": False}
 
 
 def _hybrid_plan() -> type:
@@ -189,24 +206,28 @@ _ALL = [
     ControllerSpec("stay", Stay, None,
                    "every robot stays, no computation: measures the emulator's own floor"),
     ControllerSpec("reserve-astar", LocalAStar, _reservation,
-                   "cloud: shortest paths with a one-step reservation table for connected agents"),
+                   "cloud: shortest paths with a one-step reservation table for connected agents",
+                   cloud_traits=_traits("override")),
     ControllerSpec("odrm-astar", LocalAStar, _odrm_astar,
-                   "paper's communication-aware ODrM*+A* baseline (eq. 14)"),
+                   "paper's communication-aware ODrM*+A* baseline (eq. 14)", cloud_traits=_traits("override")),
     ControllerSpec("pibt", LocalAStar, _pibt,
-                   "cloud: priority inheritance with backtracking over connected agents"),
+                   "cloud: priority inheritance with backtracking over connected agents", cloud_traits=_traits("override")),
     ControllerSpec("hybrid", LocalGru, _hybrid,
-                   "the paper's method: local-gru on board, the cloud's residual Δℓ and event-aware DL allocation"),
+                   "the paper's method: local-gru on board, the cloud's residual Δℓ and event-aware DL allocation",
+                   cloud_traits=_traits("residual", allocates=True)),
     ControllerSpec("hybrid-snr", LocalGru, _hybrid_snr,
-                   "hybrid with the DL granted by SNR rank instead of the event-aware score (same checkpoint)"),
+                   "hybrid with the DL granted by SNR rank instead of the event-aware score (same checkpoint)",
+                   cloud_traits=_traits("residual")),
     ControllerSpec("hybrid-noeem", LocalGru, _hybrid_noeem,
-                   "ablation: the cloud residual without the event estimator and the belief (own checkpoint)"),
+                   "ablation: the cloud residual without the event estimator and the belief (own checkpoint)",
+                   cloud_traits=_traits("residual", allocates=True)),
     ControllerSpec("hybrid-plan", LocalGru, _hybrid_plan,
                    "local-gru on board; the cloud plans on its belief (PIBT, intents as moving obstacles) and "
                    "overrides the top C_DL disagreeing agents (intent ULs, binding DL budget)",
                    **_plan_defaults()),
     ControllerSpec("hybrid-plan-snr", LocalGru, _hybrid_plan_snr,
                    "hybrid-plan with the DL granted by SNR rank instead of the disagreement score",
-                   **_plan_defaults()),
+                   **_plan_defaults(allocates=False)),
     ControllerSpec("hybrid-plan-resid", LocalGru, _hybrid_plan_resid,
                    "hybrid-plan with a learned residual on top of the plan (may keep, change or drop each planned "
                    "DL action; the action mask still applies)",
