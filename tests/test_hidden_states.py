@@ -280,3 +280,62 @@ def test_summary_reports_the_bits_each_link_carried(gru):
         assert s["packets"]["dl"]["bits"] > 0
         per[local] = ul["bits_per_packet"]
     assert per["local-gru"] > 8 * per["local-astar"]
+
+
+def test_an_edges_first_step_imports_no_module(gru, tmp_path):
+    """An edge's first step (obs, d2d fan-out, grants, UL packets, DL, intent) imports nothing that
+    the process had not imported before announcing itself: a lazy import there (np.unique's
+    numpy.ma) cost every edge its step-0 deadline in a 64-edge soak. A fresh interpreter, so what
+    other tests imported does not hide it."""
+    import subprocess
+    import sys
+
+    from services.bus.keys import edge_partition
+
+    run = BatchRun(RunConfig(**BASE))
+    parts = edge_partition(24, 2)
+    (tmp_path / "obs.bin").write_bytes(schemas.encode_obs_batch(0, 0, run.env.observe(), parts)[0])
+    script = tmp_path / "first_step.py"
+    # only what an edge process imports (edge_agent.__main__), then the step
+    script.write_text(f'''
+import sys, time
+import edge_agent.__main__
+import numpy as np
+from edge_agent.local_gru import LocalGru
+from edge_agent.process import EdgeLoop
+from services.bus import packets, schemas
+from services.bus.keys import Keys, edge_partition
+from services.bus.node import warm_lazy_imports
+from services.bus.timing import StepTiming
+from services.mapf.fields import FieldCache
+from services.mapf.maps import resolve_map
+
+class Node:
+    keys = Keys("unit")
+    def __init__(self):
+        self.sent = []
+    def publish(self, key, kind, **fields):
+        self.sent.append((key, kind, fields))
+
+grid = resolve_map({GEN!r}, None)
+parts = edge_partition(24, 2)
+obs = schemas.decode(open({str(tmp_path / "obs.bin")!r}, "rb").read())
+ctrl = LocalGru()
+ctrl.reset(grid, np.arange(12), FieldCache(grid), 5)
+node = Node()
+loop = EdgeLoop(node, 0, parts[0], ctrl, grid, 5, StepTiming(lockstep=False, tpkt=5.0), True, "override", parts)
+warm_lazy_imports()  # what Node.announce runs
+before = set(sys.modules)
+now = time.time_ns()
+loop.on_message("grants", {{"k": "grants", "t": 0, "ul_ids": np.arange(12), "ul_rbs": np.ones(12, np.int64)}}, now)
+loop.on_message("obs", dict(obs, t0=now), now)
+loop.on_message("d2d", {{"k": "d2d", "t": 0, "edge": 1, "ids": np.arange(12, 24), "hidden": np.zeros((12, {D_H}), np.float32)}}, now)
+loop.on_message("dl", {{"k": "dl", "t": 0, "packets": {{1: packets.encode_dl(0, 1, np.array([1]), actions=np.array([0]))}}}}, now)
+print(sorted(set(k for _, k, _ in node.sent)))
+print(sorted(set(sys.modules) - before))
+''')
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=100)
+    assert out.returncode == 0, out.stderr[-2000:]
+    kinds, new = out.stdout.strip().splitlines()[-2:]
+    assert kinds == "['d2d', 'intent', 'ulb']", out.stdout  # the whole step ran
+    assert new == "[]", f"the first step imported {new}"

@@ -106,6 +106,9 @@ class Node:
 
     # ------------------------------------------------------------ liveliness
     def announce(self, name: str | None = None) -> None:
+        """Say this process is ready for step 0 (a liveliness token). What its first step would
+        otherwise import lazily is imported first (:func:`warm_lazy_imports`)."""
+        warm_lazy_imports()
         self._token = self.session.liveliness().declare_token(self.keys.alive(name or self.role))
 
     def watch_alive(self) -> None:
@@ -160,3 +163,13 @@ class Node:
                 pass
         self._subs.clear()
         self._pubs.clear()
+
+
+def warm_lazy_imports() -> None:
+    """Import what NumPy imports only on first use, before a process announces itself.
+
+    ``np.unique`` imports ``numpy.ma`` on its first call (NumPy 2.x: 15-50 ms of CPU). An edge
+    first calls it in its step-0 d2d fan-out, so with 64 edges on two cores step 0 carried about
+    a second of import work, charged to its deadlines: step 0 was late in every soak.
+    (tests/test_hidden_states.py: an edge's first step imports no module.)"""
+    import numpy.ma  # noqa: F401
