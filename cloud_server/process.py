@@ -5,6 +5,12 @@ Per step it needs the task manager's goals (``goals`` messages: the cloud never 
 the world's ground-truth ``state``, so positions reach it only inside delivered UL packets) and
 the channel's ``ulrx`` (delivered UL packets and the agents it may answer). Its compute time travels with the DL batch so the channel can hold it against
 the cloud deadline: a slow cloud genuinely loses its DL.
+
+The goals come at the step's start, before the delivered UL: the cloud fills their distance
+fields then (:meth:`FieldCache.fill`), while the UL phase runs and it would otherwise be idle,
+so the plan does not redo them against the cloud deadline (256 fresh goals at step 0: ~15 ms of
+BFS). The fields are a pure memo, so the plans equal batch mode's; with time dilation the plan
+starts no earlier than the goals' emulated arrival plus that BFS's CPU time.
 """
 from __future__ import annotations
 
@@ -37,7 +43,8 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
     clock = EmuClock()  # (time dilation) the cloud's emulated clock: it plans one step at a time
     keys = node.keys
     _warm(controller)
-    controller.reset(grid, num_agents, DistanceCache(grid), seed)
+    fields = DistanceCache(grid)
+    controller.reset(grid, num_agents, fields, seed)
     if hasattr(controller, "warm_tables"):
         controller.warm_tables()  # per-map tables (hybrid's PER / p_DL) before step 0, not against its deadlines
     belief = Belief(num_agents, int(hidden_dim) or None)
@@ -47,7 +54,8 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
     node.announce("cloud")
     # A step is planned once both its goals and the channel's delivered UL are in, earliest first.
     inbox = StepInbox(hold_current=True)
-    stats = {"steps": 0, "compute_s": [], "bad_ul": 0, "work_cpu_s": 0.0, "work_wall_s": 0.0}
+    stats = {"steps": 0, "compute_s": [], "bad_ul": 0, "work_cpu_s": 0.0, "work_wall_s": 0.0, "fields_cpu_s": 0.0}
+    fields_ready: dict[int, float] = {}  # step -> emulated time its goals' fields were ready
     while True:
         item = node.get(POLL_S)
         if item is None:
@@ -58,6 +66,15 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
         if kind in (Kind.GOALS, Kind.ULRX):
             msg["_recv_ns"] = recv_ns
             inbox.put(kind, int(msg["t"]), msg)
+        if kind == Kind.GOALS:
+            c0, cpu0 = time.perf_counter(), time.thread_time()
+            fields.fill(np.asarray(msg["goals"], np.int64))
+            cpu = time.thread_time() - cpu0
+            stats["work_cpu_s"] += cpu
+            stats["work_wall_s"] += time.perf_counter() - c0
+            stats["fields_cpu_s"] += cpu
+            if emulated:  # sent at the step's start (t0; emulated 0)
+                fields_ready[int(msg["t"])] = timing.arrival_s(0.0, int(msg.get("t0", recv_ns)), recv_ns) + cpu
         for t in inbox.ready(Kind.ULRX, Kind.GOALS):
             m, goals = inbox.take(Kind.ULRX, t), np.asarray(inbox.take(Kind.GOALS, t)["goals"], np.int64)
             inbox.begin(t)
@@ -76,8 +93,10 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
             if emulated:  # the plan starts when the delivered UL arrives (the goals came at the step's start)
                 compute = cpu
                 recv = m["_recv_ns"]
-                clock.begin(t, timing.arrival_s(float(m.get("emu_s", 0.0)), int(m.get("sent_ns", recv)), recv),
-                            timing.tpkt)
+                ul_at = timing.arrival_s(float(m.get("emu_s", 0.0)), int(m.get("sent_ns", recv)), recv)
+                clock.begin(t, max(ul_at, fields_ready.pop(t, 0.0)), timing.tpkt)
+                for old in [k for k in fields_ready if k < t]:  # steps whose UL never came
+                    del fields_ready[old]
                 clock.charge(cpu)
                 emu["emu_s"] = clock.now
             node.publish(keys.dltx, Kind.DLTX, t=t, packets=out, compute_s=compute, sent_ns=time.time_ns(),

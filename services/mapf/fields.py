@@ -134,6 +134,14 @@ class FieldCache:
             self._fields.popitem(last=False)
         return f
 
+    def fill(self, goals: np.ndarray) -> int:
+        """Compute the fields of ``goals`` not yet cached (ahead of the step that needs them);
+        the number computed. Goals already cached move to the LRU's recent end."""
+        before = self.computed
+        for g in np.unique(np.asarray(goals, dtype=np.int64)).tolist():
+            self.field(g)
+        return self.computed - before
+
     def stack(self, goals: np.ndarray) -> np.ndarray:
         """(len(goals), H*W) int32 fields, one row per goal (rows may repeat)."""
         goals = np.asarray(goals, dtype=np.int64)

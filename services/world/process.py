@@ -222,7 +222,7 @@ def _encode_step(env, t: int, t0: int, parts) -> tuple[list[bytes], tuple[bytes,
     """Step t's observations (one message per edge process), the task manager's ``goals`` and the
     ground-truth ``state``."""
     batch = schemas.encode_obs_batch(t, t0, env.observe(), parts)
-    goals = schemas.encode(Kind.GOALS, t=t, goals=env.goals)
+    goals = schemas.encode(Kind.GOALS, t=t, t0=t0, goals=env.goals)
     state = schemas.encode(Kind.STATE, t=t, t0=t0, pos=env.pos, goals=env.goals, completed=env.episode.completed,
                            done=False)
     return batch, (goals, state)

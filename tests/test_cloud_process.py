@@ -1,0 +1,96 @@
+"""The cloud process's loop (cloud_server/process.py) driven message by message, no bus: the
+goals' distance fields are filled when the goals arrive (before the delivered UL), so the plan
+computes none, and under time dilation the plan's emulated start waits for that work."""
+from __future__ import annotations
+
+import queue
+import time
+
+import numpy as np
+import pytest
+
+from cloud_server.pibt_controller import PibtController
+from cloud_server.process import run_cloud
+from services.bus import packets
+from services.bus.keys import Keys
+from services.bus.schemas import Kind
+from services.bus.timing import StepTiming
+from services.mapf.maps import resolve_map
+
+pytestmark = pytest.mark.timeout(120)
+
+GRID = resolve_map("gen:random:16x16:0.1:seed=1", None)
+N = 6
+
+
+class FakeNode:
+    """What run_cloud uses of a Node: it feeds the queued messages, then a quit."""
+
+    keys = Keys("unit")
+    bad_messages = 0
+
+    def __init__(self, items):
+        self.q = queue.Queue()
+        for it in items:
+            self.q.put(it)
+        self.sent = []
+
+    def subscribe(self, key):
+        pass
+
+    def declare(self, *keys):
+        pass
+
+    def announce(self, name=None):
+        pass
+
+    def get(self, timeout):
+        try:
+            return self.q.get(timeout=timeout)
+        except queue.Empty:
+            return Kind.CONTROL, {"cmd": "quit"}, time.time_ns(), ""
+
+    def publish(self, key, kind, **fields):
+        self.sent.append((kind, fields))
+
+
+class CountingPibt(PibtController):
+    """PIBT that records how many BFS fields its cache computed during each plan."""
+
+    def reset(self, grid, num_agents, cache, seed):
+        self.cache, self.bfs_in_plan = cache, []
+        super().reset(grid, num_agents, cache, seed)
+
+    def plan(self, view):
+        before = self.cache.computed
+        out = super().plan(view)
+        self.bfs_in_plan.append(self.cache.computed - before)
+        return out
+
+
+def _step_messages(t, t0_ns, sent_ns, emu_ul_s):
+    free = np.flatnonzero(~GRID.obstacles.ravel())
+    pos, goals = free[:N], free[-N:]
+    ul = {i: packets.encode_ul(t, i, divmod(int(pos[i]), GRID.width), [], np.zeros((0, 2), np.int64))
+          for i in range(N)}
+    return [
+        (Kind.GOALS, {"k": "goals", "t": t, "t0": t0_ns, "goals": goals}, t0_ns, ""),
+        (Kind.ULRX, {"k": "ulrx", "t": t, "packets": ul, "answer": np.arange(N), "emu_s": emu_ul_s,
+                     "sent_ns": sent_ns}, sent_ns, ""),
+    ]
+
+
+@pytest.mark.parametrize("dilated", [False, True])
+def test_goal_fields_are_filled_on_arrival_and_the_plan_computes_none(dilated):
+    now = time.time_ns()
+    timing = StepTiming(tpkt=0.1, dilation=12.0) if dilated else None
+    ctl = CountingPibt()
+    node = FakeNode(_step_messages(0, now, now, 0.0))  # the UL "arrives" at emulated 0: earlier than the fields
+    stats = run_cloud(node, ctl, GRID, N, seed=0, steps=1, timing=timing)
+    assert stats["steps"] == 1 and ctl.bfs_in_plan == [0]  # every field was there before the plan
+    assert stats["fields_cpu_s"] > 0
+    (kind, dltx), = node.sent
+    assert kind == Kind.DLTX and len(dltx["packets"]) > 0
+    if dilated:
+        # the plan started no earlier than the fields were done, and then spent its own CPU
+        assert dltx["emu_s"] >= stats["fields_cpu_s"] + dltx["compute_s"] - 1e-9
