@@ -32,7 +32,10 @@ def _idle(node: Node) -> dict:
 
 
 # The channel's late counters, reported per step beside its packet counts (``late``).
-LATE_COUNTERS = ("ul_late_steps", "cloud_late_steps", "grants_late_steps", "dilation_misses")
+LATE_COUNTERS = ("ul_late_steps", "cloud_late_steps", "grants_late_steps", "dilation_misses", "ul_in_grace")
+# (Time dilation) how much of the cloud's wall window the UL collection may take when a UL batch
+# is still missing at the UL's wall deadline: see Channel._uplink.
+UL_GRACE_SHARE = 0.5
 
 
 def run_channel(node: Node, cfg, grid: Grid, timing: StepTiming, has_cloud: bool, hidden_dim: int = 0,
@@ -72,7 +75,7 @@ class ChannelLoop:
         self._ul_late = False  # whether the step's ULs included a late one (counted in ul_late_steps)
         self.clock = EmuClock()  # the step's emulated clock (time dilation) and the channel's work's CPU / wall
         self._prev_t: int | None = None
-        self.stats = {"dilation_misses": 0, "steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0,
+        self.stats = {"dilation_misses": 0, "ul_in_grace": 0, "steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0,
                       "cloud_late_steps": 0, "grants_late_steps": 0, "late_steps": [],
                       "exchanges": {"attempted": 0, "delivered": 0, "lost_fbl": 0, "lost_deadline": 0}}
         self._reported = dict.fromkeys(LATE_COUNTERS, 0)  # the late counters as of the last step's metrics
@@ -159,11 +162,22 @@ class ChannelLoop:
                     last_emu = max(last_emu, emu)
                     if not self.timing.on_time(emu, "ul"):
                         late.update(batch)
+                    elif ul_deadline is not None and recv_ns > ul_deadline:
+                        self.stats["ul_in_grace"] += 1
                 elif ul_deadline is not None and arrive > ul_deadline:
                     late.update(batch)
             return {k for k in want if f"edge/{k}" in self.node.alive()} <= got
 
         done = self.inbox.wait_until(ul_deadline, every_live_edge_sent, self._pump)
+        if emulated and not done:
+            # Under dilation lateness is judged on the emulated clock; the wall windows only pace
+            # the roles. A batch still missing at the UL's wall deadline (its edge was descheduled
+            # on this shared host) may come in part of the cloud's wall window, which the cloud
+            # needs only a fraction of; one on time on the emulated clock then counts as on time,
+            # as on a host with a core per process (counted: ul_in_grace). Later, it is a
+            # dilation miss (_ul_after_window): K was too small.
+            grace = int(UL_GRACE_SHARE * (self.timing.cloud - self.timing.ul) * self.timing.tpkt * self.timing.k * 1e9)
+            done = self.inbox.wait_until(ul_deadline + grace, every_live_edge_sent, self._pump)
         if emulated:  # the channel waited for the last UL, or for the UL deadline
             self.clock.arrive(min(last_emu, self.timing.deadline_s("ul")) if done else self.timing.deadline_s("ul"))
         elif not self.timing.lockstep and last_arrival:

@@ -120,3 +120,64 @@ def test_late_counts_travel_per_step_and_stand_without_the_final_report():
     assert {k: got[k] for k in LATE_COUNTERS} == {k: loop.stats[k] for k in LATE_COUNTERS}
     assert got["late_steps"] == sorted(set(loop.stats["late_steps"])) == [0]
     assert {k: got["exchanges"][k] for k in loop.stats["exchanges"]} == loop.stats["exchanges"]  # the packet counts
+
+
+class TimedNode(FakeChannelNode):
+    """A fake node whose queue releases each item at a given wall time."""
+
+    def __init__(self, alive, timed):
+        super().__init__(alive)
+        self.timed = sorted(timed, key=lambda x: x[0])
+
+    def get(self, timeout):
+        if self.timed and time.time_ns() >= self.timed[0][0]:
+            at, item = self.timed.pop(0)
+            return item
+        time.sleep(timeout)
+        return None
+
+
+@pytest.mark.parametrize("share", [0.5, 0.0])
+def test_under_dilation_a_ul_batch_in_the_grace_is_judged_on_the_emulated_clock(share, monkeypatch):
+    """K = 20, T_pkt 0.1 s: the UL's wall deadline is 600 ms after t0, the cloud's 1.2 s. Edge 1's
+    batch (on time on the emulated clock: sent at emulated 20 ms) is received 700 ms after t0,
+    its edge descheduled on a shared host. The channel gives a missing batch half the cloud's
+    wall window (UL_GRACE_SHARE): the batch counts as on time (ul_in_grace), as on a host with a
+    core per process. Without the grace (share 0) it is lost and a dilation miss."""
+    from channel_emulator import process as channel_process
+    from channel_emulator.process import ChannelLoop
+
+    monkeypatch.setattr(channel_process, "UL_GRACE_SHARE", share)
+    cfg = RunConfig(mode="service", map="gen:random:16x16:0.1:seed=2", agents=8, steps=1, seed=1, edge_processes=2,
+                    controller="pibt", rch=1.0, channel="ideal").validate()
+    grid, env = build_world(cfg)
+    now = time.time_ns()
+    t0 = now - int(0.62e9)
+    node = TimedNode({"edge/0", "edge/1", "cloud"}, [])  # a cloud that never answers: the channel waits
+    loop = ChannelLoop(node, cfg, grid, StepTiming(tpkt=0.1, dilation=20.0))
+    loop.inbox.put(Kind.STATE, 0, ({"t": 0, "t0": t0, "pos": env.pos.copy()}, t0))
+    t, t0, want = loop._state()
+    ul_ids = [int(a) for a in [f for k, f in node.sent if k == Kind.GRANTS][0]["ul_ids"]]
+    assert want == {0, 1}
+
+    def batch(edge, sent_ns):
+        ids = [a for a in ul_ids if (a >= 4) == (edge == 1)]
+        return {"k": Kind.ULB, "t": 0, "edge": edge, "packets": {a: bytes(40) for a in ids}, "emu_s": 0.02,
+                "sent_ns": sent_ns}
+
+    loop.inbox.put(Kind.ULB, 0, (batch(0, t0 + int(0.4e9)), t0 + int(0.4e9)))  # in its wall window
+    at = t0 + int(0.70e9)
+    node.timed = [(at, (Kind.ULB, batch(1, at), at, "ulb"))]
+    delivered, answer = loop._uplink(t, t0, want)
+    dl, scores = loop._cloud(t, t0, delivered, answer)
+    loop._downlink(t, want, dl, scores)
+    _, outcomes = loop.core.step_record()
+    late_ids = [a for a in ul_ids if a >= 4]
+    assert loop.stats["ul_in_grace"] == (1 if share else 0)
+    if share:
+        assert sorted(delivered) == ul_ids and outcomes["ul_lost_deadline"] == []
+        assert loop.stats["dilation_misses"] == 0 and loop.stats["ul_late_steps"] == 0
+    else:  # it came while the channel waited on the cloud: lost to the deadline, and K was too small
+        assert sorted(delivered) == [a for a in ul_ids if a < 4]
+        assert outcomes["ul_lost_deadline"] == late_ids
+        assert loop.stats["dilation_misses"] == 1 and loop.stats["ul_late_steps"] == 1

@@ -10,7 +10,10 @@ have. Each run therefore measures that contention and states it:
 - **runnable processes against cores**, sampled once per step from /proc/loadavg during the run;
 - **clock slips** (the world restarted its step clock after an overrun);
 - with time dilation, **dilation misses**: messages that came after their wall-clock window but
-  were on time on the emulated clock (K was too small for this host).
+  were on time on the emulated clock (K was too small for this host); and ``ul_in_grace``, UL
+  batches that came after the UL's wall deadline but inside the grace the channel then gives
+  them (channel_emulator/process.py): judged on the emulated clock, so no result moved, but a
+  sign that the host came close to K's limit.
 
 Without dilation the deadlines are decided on wall time, so any of the first three makes the run
 unfaithful. With dilation the compute is charged as CPU time and the contention no longer decides
@@ -91,7 +94,8 @@ def timing_report(finals: dict, world: dict, steps: int, timing: dict, cores: in
         load = None
     return {**timing, "faithful": not reasons, "reasons": reasons, "roles": per_role, "cores": cores,
             "runnable": run, "runnable_per_core": round(run["mean"] / cores, 3) if run["mean"] is not None else None,
-            "clock_slips": slips, "dilation_misses": misses, "load_avg": load,
+            "clock_slips": slips, "dilation_misses": misses,
+            "ul_in_grace": int(finals.get("channel", {}).get("stats", {}).get("ul_in_grace", 0)), "load_avg": load,
             "time_dilation": dilation, "warnings": list(warnings or [])}
 
 
