@@ -94,8 +94,10 @@ def test_overload_check_uses_autos_edge_window(monkeypatch):
     assert not ul_only["overload"] and d2d["overload"]  # K = 10 sits between the two windows
     w = scale_model.overload_warnings(cfg, cores=2, background=0)
     assert len(w) == 1 and "against a d2d window of 200.0 ms" in w[0], w
-    k = scale_model.auto_dilation(256, 64, 0.1, 2, 0.0, ul=0.2, edge_extra=1.4)
+    k = scale_model.auto_dilation(256, 64, 0.1, 2, 0.0, ul=0.2, edge_extra=1.4, margin=scale_model.D2D_MARGIN)
     assert k > 10 and w[0].endswith(f"K={k:g})")
+    # the d2d window's fan-out gets the smaller share (a d2d payload is one more leg)
+    assert k > scale_model.auto_dilation(256, 64, 0.1, 2, 0.0, ul=0.2, edge_extra=1.4)
     import dataclasses
     assert scale_model.overload_warnings(dataclasses.replace(cfg, time_dilation=k), cores=2, background=0) == []
     pibt = dataclasses.replace(cfg, controller="pibt")  # local-astar edges: no d2d, the UL window

@@ -34,6 +34,12 @@ COEFFS = {
 # The share of each window the model's prediction may use: the fit's scatter (up to 15 %) and the
 # wake-ups and queueing a CPU-time model does not see get the other half.
 MARGIN = 0.5
+# With d2d the edges' fan-out must fit the d2d window, and a d2d payload is one more leg (edge ->
+# router -> edge) that the fan-out model does not count: measured at MARGIN (auto's K = 12 for
+# hybrid-plan, 14.5 for hybrid at 256 agents / 64 edges), 1,000-step soaks kept 92.0 % / 99.4 %
+# (hybrid-plan, two runs) and 99.0 % (hybrid) of steps on time, their misses late ULs after a d2d
+# wait (docs/scale.md). So the fan-out gets this smaller share of the d2d window.
+D2D_MARGIN = 0.35
 # K is picked in steps of this much (a K of 2.37 buys nothing over 2.5 but reads worse).
 K_STEP = 0.5
 
@@ -150,9 +156,11 @@ def edge_extra_ms(cfg, steps: int = 12) -> float:
 
 
 def predict(agents: int, edge_processes: int, tpkt: float, cores: int, background: float = 0.0,
-            k: float = 1.0, ul: float = 0.30, intent: float = 0.95, edge_extra: float = 0.0) -> dict:
+            k: float = 1.0, ul: float = 0.30, intent: float = 0.95, edge_extra: float = 0.0,
+            margin: float = MARGIN) -> dict:
     """The model's step on this host, against the windows at dilation K (wall ms). ``edge_extra``:
-    the on-board controller's CPU per edge step beyond local-astar's (:func:`edge_extra_ms`)."""
+    the on-board controller's CPU per edge step beyond local-astar's (:func:`edge_extra_ms`);
+    ``margin``: the share of the edges' window the fan-out may take (:func:`window_margin`)."""
     cpu = role_cpu_ms(agents, edge_processes)
     cpu["edge"] += max(0.0, float(edge_extra))
     c_eff = effective_cores(cores, background)
@@ -165,16 +173,17 @@ def predict(agents: int, edge_processes: int, tpkt: float, cores: int, backgroun
             "fanout_ms": round(fanout, 2), "step_ms": round(step, 2), "ul_wakeups_ms": round(wake_ms, 2),
             "ul_window_ms": round(ul_ms, 2),
             "intent_window_ms": round(intent_ms, 2), "k": k, "edge_extra_ms": round(float(edge_extra), 3),
-            "overload": fanout > MARGIN * ul_ms or wake_ms > MARGIN * ul_ms or step > MARGIN * intent_ms}
+            "margin": margin,
+            "overload": fanout > margin * ul_ms or wake_ms > MARGIN * ul_ms or step > MARGIN * intent_ms}
 
 
 def auto_dilation(agents: int, edge_processes: int, tpkt: float, cores: int, background: float,
-                  ul: float = 0.30, intent: float = 0.95, edge_extra: float = 0.0) -> float:
-    """The smallest K (a multiple of :data:`K_STEP`, at least 1) at which the model's fan-out and
-    the UL path's wake-ups each fit :data:`MARGIN` of the UL window and its step :data:`MARGIN`
-    of the intent window."""
-    p = predict(agents, edge_processes, tpkt, cores, background, 1.0, ul, intent, edge_extra)
-    need = max(1.0, p["fanout_ms"] / (MARGIN * p["ul_window_ms"]), p["ul_wakeups_ms"] / (MARGIN * p["ul_window_ms"]),
+                  ul: float = 0.30, intent: float = 0.95, edge_extra: float = 0.0, margin: float = MARGIN) -> float:
+    """The smallest K (a multiple of :data:`K_STEP`, at least 1) at which the model's fan-out fits
+    ``margin`` of the edges' window, the UL path's wake-ups :data:`MARGIN` of it and its step
+    :data:`MARGIN` of the intent window."""
+    p = predict(agents, edge_processes, tpkt, cores, background, 1.0, ul, intent, edge_extra, margin)
+    need = max(1.0, p["fanout_ms"] / (margin * p["ul_window_ms"]), p["ul_wakeups_ms"] / (MARGIN * p["ul_window_ms"]),
                p["step_ms"] / (MARGIN * p["intent_window_ms"]))
     return math.ceil(need / K_STEP - 1e-9) * K_STEP
 
@@ -190,6 +199,11 @@ def edge_window(cfg) -> tuple[float, float, str]:
     return (StepTiming.d2d, extra, "d2d") if d2d_exchanged(cfg) else (StepTiming.ul, extra, "UL")
 
 
+def window_margin(window: str) -> float:
+    """The share of the edges' window (:func:`edge_window`'s name) the model's fan-out may take."""
+    return D2D_MARGIN if window == "d2d" else MARGIN
+
+
 def overload_warnings(cfg, cores: int | None = None, background: float | None = None) -> list[str]:
     """One line per predicted overload of a service run with ``cfg`` on this host (empty: none
     predicted, or batch mode / lockstep, where no deadline binds). The same model, edge cost and
@@ -202,10 +216,12 @@ def overload_warnings(cfg, cores: int | None = None, background: float | None = 
     cores = host_cores() if cores is None else cores
     background = background_load() if background is None else background
     k = float(cfg.time_dilation) if cfg.time_dilation is not None else 1.0
-    p = predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k, ul=ul, edge_extra=extra)
+    margin = window_margin(window)
+    p = predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k, ul=ul, edge_extra=extra, margin=margin)
     if not p["overload"]:
         return []
-    k_auto = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, ul=ul, edge_extra=extra)
+    k_auto = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, ul=ul, edge_extra=extra,
+                           margin=margin)
     return [f"overload predicted: the scale model puts the fan-out at {p['fanout_ms']} ms and the step at "
             f"{p['step_ms']} ms of wall time on {cores} cores beside {p['background']:g} runnable processes, against a "
             f"{window} window of {p['ul_window_ms']} ms and an intent window of {p['intent_window_ms']} ms at K={k:g}; "
@@ -221,13 +237,17 @@ def resolve_time_dilation(cfg):
         return cfg, None
     if cfg.time_dilation != "auto":
         return cfg, {"requested": float(cfg.time_dilation), "k": float(cfg.time_dilation)}
-    ul, extra, _ = edge_window(cfg)  # before sampling the background: the probe itself is not background
+    ul, extra, window = edge_window(cfg)  # before sampling the background: the probe itself is not background
+    margin = window_margin(window)
     cores, background = host_cores(), background_load()
-    k = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, ul=ul, edge_extra=extra)
+    k = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, ul=ul, edge_extra=extra,
+                      margin=margin)
     return dataclasses.replace(cfg, time_dilation=k), {
         "requested": "auto", "k": k, "rule": f"smallest multiple of {K_STEP} (>= 1) putting the model's fan-out "
-                                             f"and the UL path's wake-ups each within {MARGIN:g} of the UL window "
-                                             f"and its step within {MARGIN:g} of the intent window; the edge's "
-                                             f"cost includes the on-board controller's measured CPU beyond "
-                                             f"local-astar's; with d2d the fan-out must fit the d2d window",
-        "model": predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k, ul=ul, edge_extra=extra)}
+                                             f"within {MARGIN:g} of the UL window ({D2D_MARGIN:g} of the d2d window "
+                                             f"where the edges exchange d2d: the fan-out must fit that window), the "
+                                             f"UL path's wake-ups within {MARGIN:g} of the UL window and its step "
+                                             f"within {MARGIN:g} of the intent window; the edge's cost includes the "
+                                             f"on-board controller's measured CPU beyond local-astar's",
+        "model": predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k, ul=ul, edge_extra=extra,
+                         margin=margin)}
