@@ -385,6 +385,18 @@ class EdgeLoop:
 _NO_IDS = np.zeros(0, np.int64)
 
 
+def publishers(keys, edge_index: int, n_edges: int, has_cloud: bool, d2d: bool) -> list[str]:
+    """Every key an edge publishes on, declared before it announces itself. With d2d that is
+    every other edge's d2d key: as its robots move an edge meets nearly every other edge (3,974
+    of the 4,032 pairs within 80 steps at 256 agents / 64 edges), and a publisher declared on first
+    use took up to 100 ms of wall time inside the step (786 of those took over 2 ms), most at
+    step 0 and in the first 50 steps, where the soaks' late ULs were."""
+    out = [keys.intent(edge_index)] + ([keys.ulb(edge_index)] if has_cloud else [])
+    if d2d:
+        out += [keys.d2d(k) for k in range(n_edges) if k != edge_index]
+    return out
+
+
 def run_edge(node: Node, edge_index: int, agent_ids: range, controller, grid: Grid, seed: int,
              timing: StepTiming, has_cloud: bool, cloud_mode: str = "override", steps: int | None = None,
              parts: list[range] | None = None, ul_content: str = "paper", sender_hidden: bool = False) -> dict:
@@ -395,9 +407,8 @@ def run_edge(node: Node, edge_index: int, agent_ids: range, controller, grid: Gr
                  np.arange(agent_ids.start, agent_ids.stop), f"edge controller {controller_name(controller)}: reset")
     loop = EdgeLoop(node, edge_index, agent_ids, controller, grid, seed, timing, has_cloud, cloud_mode, parts,
                     ul_content, sender_hidden)
+    node.declare(*publishers(node.keys, edge_index, loop.n_edges, has_cloud, loop.d2d))
     keys = node.keys
-    # (d2d publishers are declared on first use: an edge talks only to the edges near its robots.)
-    node.declare(keys.intent(edge_index), *((keys.ulb(edge_index),) if has_cloud else ()))
     if loop.d2d and timing.lockstep:
         node.watch_alive()  # a lockstep d2d wait waits only for live edges
     node.subscribe_callback(keys.obs(edge_index), loop.on_message)

@@ -339,3 +339,18 @@ print(sorted(set(sys.modules) - before))
     kinds, new = out.stdout.strip().splitlines()[-2:]
     assert kinds == "['d2d', 'intent', 'ulb']", out.stdout  # the whole step ran
     assert new == "[]", f"the first step imported {new}"
+
+
+def test_an_edge_declares_every_publisher_before_it_announces():
+    """With d2d an edge declares every other edge's d2d key up front: declared on first use, a
+    publisher cost up to 100 ms of wall time inside a step, and an edge meets nearly every other
+    edge within tens of steps. Without d2d (or without a cloud) only its own intent / UL keys."""
+    from edge_agent.process import publishers
+    from services.bus.keys import Keys
+
+    keys = Keys("unit")
+    d2d = publishers(keys, 2, 5, True, True)
+    assert d2d[:2] == [keys.intent(2), keys.ulb(2)]
+    assert sorted(d2d[2:]) == sorted(keys.d2d(k) for k in (0, 1, 3, 4))
+    assert publishers(keys, 2, 5, True, False) == [keys.intent(2), keys.ulb(2)]
+    assert publishers(keys, 2, 5, False, False) == [keys.intent(2)]
