@@ -121,7 +121,9 @@ def _warm(controller) -> None:
     g = empty_map(4, 4)
     controller.reset(g, 2, DistanceCache(g), 0)
     d_h = int(getattr(controller, "hidden_dim", 0) or 0)  # a controller reading hidden states gets zeros
+    # Both agents report the intent "stay" while their plan moves them: a controller that plans
+    # only where plan and intent disagree (hybrid-plan) runs its whole plan too.
     view = CloudView(t=0, positions=np.array([0, 15]), last_seen=np.zeros(2, np.int64), goals=np.array([15, 0]),
                      reported=np.ones(2, bool), answer=np.ones(2, bool),
-                     hidden=np.zeros((2, d_h), np.float32) if d_h else None)
+                     hidden=np.zeros((2, d_h), np.float32) if d_h else None, intents=np.zeros(2, np.int64))
     dl_packets(0, controller, view, {})

@@ -94,3 +94,59 @@ def test_goal_fields_are_filled_on_arrival_and_the_plan_computes_none(dilated):
     if dilated:
         # the plan started no earlier than the fields were done, and then spent its own CPU
         assert dltx["emu_s"] >= stats["fields_cpu_s"] + dltx["compute_s"] - 1e-9
+
+
+WARM_SCRIPT = '''
+import sys
+import numba
+import numpy as np
+from cloud_server.core import dl_packets
+from cloud_server.process import _warm
+from services.mapf.controller import CloudView
+from services.mapf.env import EnvConfig, LifelongEnv
+from services.mapf.heuristics import DistanceCache
+from services.mapf.maps import resolve_map
+from services.runner.config import RunConfig
+from services.runner.controllers import CONTROLLERS
+
+name = sys.argv[1]
+cfg = RunConfig(map="gen:random:24x24:0.15:seed=3", agents=40, steps=4, seed=1, controller=name).validate()
+grid = resolve_map(cfg.map, None)
+env = LifelongEnv(grid, EnvConfig(agents=40, steps=4, seed=1))
+ctl = CONTROLLERS[name].make_cloud(cfg)
+_warm(ctl)
+ctl.reset(grid, 40, DistanceCache(grid), 1)
+
+def signatures():
+    out = {}
+    for mod_name, mod in list(sys.modules.items()):
+        if mod_name.startswith(("services", "cloud_server")):
+            for k, v in list(vars(mod).items()):
+                if isinstance(v, numba.core.registry.CPUDispatcher):
+                    out[mod_name + "." + k] = set(map(str, v.signatures))
+    return out
+
+before = signatures()
+n = 40
+view = CloudView(t=0, positions=env.pos.copy(), last_seen=np.zeros(n, np.int64), goals=env.goals.copy(),
+                 reported=np.ones(n, bool), answer=np.ones(n, bool), intents=np.zeros(n, np.int64))
+dl_packets(0, ctl, view, {})
+after = signatures()
+print(sorted(k for k, v in after.items() if v - before.get(k, set())))
+'''
+
+
+@pytest.mark.parametrize("name", ["pibt", "hybrid-plan", "odrm-astar", "reserve-astar"])
+def test_the_warm_up_compiles_every_kernel_a_real_plan_calls(name, tmp_path):
+    """The cloud plans once on a 4x4 map before it announces itself (process._warm) so that step
+    0's plan compiles nothing against its deadline: a real plan afterwards adds no numba
+    signature. (hybrid-plan's warm view had no intents, so its PIBT never ran and step 0's plan
+    loaded pibt_best_of, late in every soak.) A fresh interpreter per controller."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "warm.py"
+    script.write_text(WARM_SCRIPT)
+    out = subprocess.run([sys.executable, str(script), name], capture_output=True, text=True, timeout=110)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
