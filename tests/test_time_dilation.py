@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
 import pytest
 
 from services.bus.timing import EmuClock, StepTiming
@@ -79,6 +80,41 @@ def test_auto_k_grows_with_the_load_and_fits_the_model_windows():
     big = RunConfig(map="gen:random:64x64:0.2:seed=1", agents=256, edge_processes=64, mode="service")
     assert scale_model.overload_warnings(big, cores=2, background=0)[0].startswith("overload predicted")
     assert scale_model.overload_warnings(RunConfig(**{**CFG, "agents": 12}), cores=2, background=0) == []
+
+
+def test_the_hypervisors_steal_leaves_fewer_cores_and_auto_measures_it():
+    """Steal (a virtual machine's vCPUs given to something else) is on no process's CPU clock but
+    on every wall clock: the model gives the run what the hypervisor leaves of each core, and
+    ``auto`` measures it with every core busy (its spinning children stopped by PID)."""
+    idle = scale_model.predict(256, 64, 0.1, 2, 0.0, 10.0)
+    stolen = scale_model.predict(256, 64, 0.1, 2, 0.0, 10.0, steal=0.2)
+    assert stolen["fanout_ms"] == pytest.approx(idle["fanout_ms"] / 0.8, rel=1e-3) and stolen["steal"] == 0.2
+    k, k_stolen = (scale_model.auto_dilation(256, 64, 0.1, 2, 0.0, steal=s) for s in (0.0, 0.2))
+    assert k_stolen > k and not scale_model.predict(256, 64, 0.1, 2, 0.0, k_stolen, steal=0.2)["overload"]
+    assert scale_model.predict(256, 64, 0.1, 2, 0.0, k_stolen - scale_model.K_STEP, steal=0.2)["overload"]
+    assert scale_model.steal_share((10, 1000), (30, 1200)) == 0.1
+    assert scale_model.steal_share((10, 1000), (10, 1000)) is None and scale_model.steal_share(None, (1, 2)) is None
+    before = set(psutil.Process().children(recursive=True))
+    share = scale_model.host_steal(seconds=0.3)
+    assert 0.0 <= share <= scale_model.STEAL_MAX
+    assert set(psutil.Process().children(recursive=True)) <= before  # every spinner stopped
+
+
+def test_the_run_reports_the_hypervisors_steal():
+    finals = {"channel": {"stats": {"steps": 10, "work_cpu_s": 0.01, "work_wall_s": 0.011}}, "_link": {}}
+    world = {"clock_slips": [], "work_cpu_s": 0.01, "work_wall_s": 0.011}
+    calm = [(0, 0), (1, 1000), (2, 2000), (3, 3000)]
+    r = timing_report(finals, world, 10, StepTiming().to_dict(), cores=2, runnable=[1], jiffies=calm)
+    assert r["faithful"] and r["steal"] == {"share": 0.001, "p90": 0.001, "max": 0.001, "steps_high": 0,
+                                            "samples": 4}
+    stormy = [(0, 0), (1, 1000), (401, 2000), (402, 3000), None]  # one step lost 40 % to the hypervisor
+    r = timing_report(finals, world, 10, StepTiming().to_dict(), cores=2, runnable=[1], jiffies=stormy)
+    assert not r["faithful"] and "the hypervisor took 13.4 %" in r["reasons"][0] and "1 steps above 25 %" in \
+        r["reasons"][0] and r["steal"]["max"] == 0.4
+    # with dilation it is stated, not a verdict (wall transits are charged / K)
+    r = timing_report(finals, world, 10, StepTiming(dilation=3.0).to_dict(), cores=2, runnable=[1], jiffies=stormy)
+    assert r["faithful"] and r["steal"]["share"] == 0.134
+    assert timing_report(finals, world, 10, StepTiming().to_dict(), cores=2, runnable=[1])["steal"]["share"] is None
 
 
 def test_overload_check_uses_autos_edge_window(monkeypatch):

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import math
 import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -62,6 +64,51 @@ def runnable_now() -> int | None:
             return max(0, int(f.read().split()[3].split("/")[0]) - 1)
     except (OSError, IndexError, ValueError):
         return None
+
+
+def cpu_jiffies() -> tuple[int, int] | None:
+    """(steal, total) CPU time of the host since boot, in jiffies over all CPUs (/proc/stat's
+    first line); None where unreadable. Steal is the time the hypervisor gave this virtual
+    machine's vCPUs to something else while they had work: the run lost it, on no process's
+    CPU clock (a thread's CPU time excludes it) but on every wall clock."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    return (v[7], sum(v)) if len(v) == 8 else None
+
+
+def steal_share(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """The share of the host's CPU time the hypervisor took between two :func:`cpu_jiffies`."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return max(0.0, min(1.0, (after[0] - before[0]) / (after[1] - before[1])))
+
+
+# ``auto`` measures the steal with every core busy for this long (steal shows only under load:
+# measured on this 2-core host, 0-1 % idle, 11-12.5 % with both cores busy)
+STEAL_PROBE_S = 1.5
+STEAL_MAX = 0.9  # a host that keeps more than this gives the run nothing to plan with
+
+
+def host_steal(seconds: float = STEAL_PROBE_S, cores: int | None = None) -> float:
+    """The share of CPU time the hypervisor takes from this host while every core is busy: one
+    spinning child process per core for ``seconds`` (stopped by PID), /proc/stat's steal
+    against its total over that time. 0.0 where /proc/stat has no steal (bare metal)."""
+    cores = host_cores() if cores is None else cores
+    spin = f"import time\ne = time.perf_counter() + {seconds + 0.5}\nwhile time.perf_counter() < e: pass"
+    kids = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(cores)]
+    try:
+        time.sleep(0.2)  # the children are spinning
+        before = cpu_jiffies()
+        time.sleep(seconds)
+        share = steal_share(before, cpu_jiffies())
+    finally:
+        for k in kids:
+            k.kill()
+            k.wait()
+    return min(STEAL_MAX, share or 0.0)
 
 
 def background_load(samples: int = 5, interval_s: float = 0.02) -> float:
@@ -157,14 +204,16 @@ def edge_extra_ms(cfg, steps: int = 12) -> float:
 
 def predict(agents: int, edge_processes: int, tpkt: float, cores: int, background: float = 0.0,
             k: float = 1.0, ul: float = 0.30, intent: float = 0.95, edge_extra: float = 0.0,
-            margin: float = MARGIN) -> dict:
+            margin: float = MARGIN, steal: float = 0.0) -> dict:
     """The model's step on this host, against the windows at dilation K (wall ms). ``edge_extra``:
     the on-board controller's CPU per edge step beyond local-astar's (:func:`edge_extra_ms`);
-    ``margin``: the share of the edges' window the fan-out may take (:func:`window_margin`)."""
+    ``margin``: the share of the edges' window the fan-out may take (:func:`window_margin`);
+    ``steal``: the share of each core the hypervisor takes under load (:func:`host_steal`)."""
     cpu = role_cpu_ms(agents, edge_processes)
     cpu["edge"] += max(0.0, float(edge_extra))
-    c_eff = effective_cores(cores, background)
-    c_edges = effective_cores(cores, background / EDGE_WEIGHT)  # the edges' share beside the background
+    left = 1.0 - min(STEAL_MAX, max(0.0, float(steal)))  # of each core, what the run gets
+    c_eff = effective_cores(cores, background) * left
+    c_edges = effective_cores(cores, background / EDGE_WEIGHT) * left  # the edges' share beside the background
     fanout = edge_processes * cpu["edge"] / c_edges + (cpu["router"] + cpu["world"]) / c_eff
     step = fanout + cpu["channel"] + cpu["cloud"]
     ul_ms, intent_ms = ul * tpkt * k * 1e3, intent * tpkt * k * 1e3
@@ -173,16 +222,17 @@ def predict(agents: int, edge_processes: int, tpkt: float, cores: int, backgroun
             "fanout_ms": round(fanout, 2), "step_ms": round(step, 2), "ul_wakeups_ms": round(wake_ms, 2),
             "ul_window_ms": round(ul_ms, 2),
             "intent_window_ms": round(intent_ms, 2), "k": k, "edge_extra_ms": round(float(edge_extra), 3),
-            "margin": margin,
+            "margin": margin, "steal": round(float(steal), 4),
             "overload": fanout > margin * ul_ms or wake_ms > MARGIN * ul_ms or step > MARGIN * intent_ms}
 
 
 def auto_dilation(agents: int, edge_processes: int, tpkt: float, cores: int, background: float,
-                  ul: float = 0.30, intent: float = 0.95, edge_extra: float = 0.0, margin: float = MARGIN) -> float:
+                  ul: float = 0.30, intent: float = 0.95, edge_extra: float = 0.0, margin: float = MARGIN,
+                  steal: float = 0.0) -> float:
     """The smallest K (a multiple of :data:`K_STEP`, at least 1) at which the model's fan-out fits
     ``margin`` of the edges' window, the UL path's wake-ups :data:`MARGIN` of it and its step
     :data:`MARGIN` of the intent window."""
-    p = predict(agents, edge_processes, tpkt, cores, background, 1.0, ul, intent, edge_extra, margin)
+    p = predict(agents, edge_processes, tpkt, cores, background, 1.0, ul, intent, edge_extra, margin, steal)
     need = max(1.0, p["fanout_ms"] / (margin * p["ul_window_ms"]), p["ul_wakeups_ms"] / (MARGIN * p["ul_window_ms"]),
                p["step_ms"] / (MARGIN * p["intent_window_ms"]))
     return math.ceil(need / K_STEP - 1e-9) * K_STEP
@@ -240,14 +290,17 @@ def resolve_time_dilation(cfg):
     ul, extra, window = edge_window(cfg)  # before sampling the background: the probe itself is not background
     margin = window_margin(window)
     cores, background = host_cores(), background_load()
+    steal = host_steal(cores=cores)  # after the background: its spinning children are not background
     k = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, ul=ul, edge_extra=extra,
-                      margin=margin)
+                      margin=margin, steal=steal)
     return dataclasses.replace(cfg, time_dilation=k), {
         "requested": "auto", "k": k, "rule": f"smallest multiple of {K_STEP} (>= 1) putting the model's fan-out "
                                              f"within {MARGIN:g} of the UL window ({D2D_MARGIN:g} of the d2d window "
                                              f"where the edges exchange d2d: the fan-out must fit that window), the "
                                              f"UL path's wake-ups within {MARGIN:g} of the UL window and its step "
                                              f"within {MARGIN:g} of the intent window; the edge's cost includes the "
-                                             f"on-board controller's measured CPU beyond local-astar's",
+                                             f"on-board controller's measured CPU beyond local-astar's, and the cores "
+                                             f"what the hypervisor leaves of them under load (the steal measured with "
+                                             f"every core busy for {STEAL_PROBE_S:g} s)",
         "model": predict(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, k, ul=ul, edge_extra=extra,
-                         margin=margin)}
+                         margin=margin, steal=steal)}

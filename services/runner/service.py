@@ -275,7 +275,7 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
     run directory) and, at the end, keep serving until one scrape of the final values (at most
     ``metrics_linger_s``; docs/metrics.md)."""
     from services.runner.recording import BusRecorder
-    from services.runner.scale_model import host_cores, overload_warnings, runnable_now
+    from services.runner.scale_model import cpu_jiffies, host_cores, overload_warnings, runnable_now
 
     warnings = overload_warnings(cfg)  # before anything starts: what the scale model predicts here
     for w in warnings:
@@ -283,6 +283,7 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
     launch = ServiceRun(cfg, run_dir, **launch_kwargs)
     cfg = launch.cfg  # (time_dilation resolved)
     runnable: list[int | None] = []  # runnable processes on the host, once per step (timing report)
+    jiffies: list = [cpu_jiffies()]  # the host's (steal, total) CPU time, at the start and once per step
     report = None
     if metrics_port is not None:
         from services.runner.prometheus import RunMetrics
@@ -316,6 +317,7 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
             t = _drain(launch, finals, on_step, bar, recorder, timeout=0.1)
             if t is not None and t > last_t:
                 runnable.append(runnable_now())
+                jiffies.append(cpu_jiffies())
                 if faults is not None:  # once for every step, also those drained together with a later one
                     for done in range(last_t + 1, t + 1):
                         faults(launch, done)
@@ -343,7 +345,8 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
 
         world = finals["world"]["summary"]["world"]
         report = timing_report(finals, world, int(finals["world"]["summary"].get("steps", 0)),
-                               timing_for(cfg).to_dict(), host_cores(), runnable, launch.dilation, warnings)
+                               timing_for(cfg).to_dict(), host_cores(), runnable, launch.dilation, warnings,
+                               jiffies + [cpu_jiffies()])
     except BaseException:
         _close_metrics(launch, 0.0)
         raise

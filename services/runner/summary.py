@@ -87,7 +87,10 @@ def format_summary(s: dict) -> str:
         lines.append(f"  timing            {badge(tm)}")
         r = tm.get("runnable") or {}
         roles = "  ".join(f"{k} {v['cpu_ms']:g}/{v['wall_ms']:g}" for k, v in (tm.get("roles") or {}).items())
-        lines.append(f"  contention        runnable {r.get('mean')} on {tm.get('cores')} cores  "
+        st = tm.get("steal") or {}
+        steal = f"  steal {100 * st['share']:.1f} % (max {100 * st['max']:.0f} % in a step)" \
+            if st.get("share") is not None else ""
+        lines.append(f"  contention        runnable {r.get('mean')} on {tm.get('cores')} cores{steal}  "
                      f"cpu/wall ms per step: {roles}")
     lines.append(f"  wall              {s['wall_s']:.3f} s")
     return "\n".join(lines)

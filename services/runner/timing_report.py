@@ -8,6 +8,11 @@ have. Each run therefore measures that contention and states it:
 - **per role, CPU against wall time of its step's work** (``cpu_ms`` / ``wall_ms`` per step;
   ``stretch`` = wall / CPU: above :data:`STRETCH_MAX` the work waited for a core);
 - **runnable processes against cores**, sampled once per step from /proc/loadavg during the run;
+- **the hypervisor's steal**: the share of the host's CPU time that it gave to something else
+  while the run had work (/proc/stat, sampled once per step: run-wide, per step's p90 and max,
+  and the steps above :data:`STEAL_STEP_HIGH`). No process's CPU clock sees it, every wall clock
+  does: without dilation a run with more than :data:`STEAL_MAX` of it is not faithful; with
+  dilation it is stated beside the misses (a wall transit charged / K includes it);
 - **clock slips** (the world restarted its step clock after an overrun);
 - with time dilation, **dilation misses**: messages that came after their wall-clock window but
   were on time on the emulated clock (K was too small for this host); and ``ul_in_grace``, UL
@@ -24,6 +29,9 @@ from __future__ import annotations
 import os
 
 STRETCH_MAX = 1.5
+# without dilation, more steal than this over the run makes it unfaithful (the deadlines measured it)
+STEAL_MAX = 0.05
+STEAL_STEP_HIGH = 0.25
 # below this much CPU per step a role's stretch is timer noise, not contention
 MIN_CPU_MS = 0.05
 
@@ -60,11 +68,28 @@ def runnable_stats(samples: list[int | None]) -> dict:
             "samples": len(vals)}
 
 
+def steal_stats(jiffies: list) -> dict:
+    """The hypervisor's steal over the run from per-step :func:`scale_model.cpu_jiffies` samples
+    (``(steal, total)`` or None): its share of all CPU time, and per step between samples."""
+    from services.runner.scale_model import steal_share
+
+    pts = [j for j in jiffies if j is not None]
+    per = sorted(s for s in (steal_share(a, b) for a, b in zip(pts, pts[1:])) if s is not None)
+    share = steal_share(pts[0], pts[-1]) if len(pts) > 1 else None
+    if share is None or not per:
+        return {"share": None, "p90": None, "max": None, "steps_high": 0, "samples": len(pts)}
+    return {"share": round(share, 4), "p90": round(per[int(0.9 * (len(per) - 1))], 4), "max": round(per[-1], 4),
+            "steps_high": sum(1 for s in per if s > STEAL_STEP_HIGH), "samples": len(pts)}
+
+
 def timing_report(finals: dict, world: dict, steps: int, timing: dict, cores: int, runnable: list,
-                  dilation: dict | None = None, warnings: list[str] | None = None) -> dict:
-    """``timing``: the run's StepTiming as a dict (its fields stay at the top level)."""
+                  dilation: dict | None = None, warnings: list[str] | None = None,
+                  jiffies: list | None = None) -> dict:
+    """``timing``: the run's StepTiming as a dict (its fields stay at the top level); ``jiffies``:
+    per-step :func:`scale_model.cpu_jiffies` samples (the hypervisor's steal)."""
     per_role = roles(finals, world, steps)
     run = runnable_stats(runnable)
+    steal = steal_stats(jiffies or [])
     slips = len(world.get("clock_slips", []))
     misses = int(world.get("dilation_misses", 0)) + sum(
         int(f.get("stats", {}).get("dilation_misses", 0)) for k, f in finals.items()
@@ -81,6 +106,10 @@ def timing_report(finals: dict, world: dict, steps: int, timing: dict, cores: in
     else:
         if slips:
             reasons.append(f"{slips} clock slips (a step overran its T_pkt)")
+        if steal["share"] is not None and steal["share"] > STEAL_MAX:
+            reasons.append(f"the hypervisor took {100 * steal['share']:.1f} % of the host's CPU time during the run "
+                           f"(steal; {steal['steps_high']} steps above {100 * STEAL_STEP_HIGH:g} %): the deadlines "
+                           f"measured it")
         if run["mean"] is not None and run["mean"] > cores:
             reasons.append(f"{run['mean']:g} runnable processes on average on {cores} cores: processes waited for "
                            f"a core, and the deadlines measured that wait")
@@ -93,7 +122,7 @@ def timing_report(finals: dict, world: dict, steps: int, timing: dict, cores: in
     except OSError:
         load = None
     return {**timing, "faithful": not reasons, "reasons": reasons, "roles": per_role, "cores": cores,
-            "runnable": run, "runnable_per_core": round(run["mean"] / cores, 3) if run["mean"] is not None else None,
+            "runnable": run, "steal": steal, "runnable_per_core": round(run["mean"] / cores, 3) if run["mean"] is not None else None,
             "clock_slips": slips, "dilation_misses": misses,
             "ul_in_grace": int(finals.get("channel", {}).get("stats", {}).get("ul_in_grace", 0)), "load_avg": load,
             "time_dilation": dilation, "warnings": list(warnings or [])}
