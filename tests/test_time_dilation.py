@@ -103,14 +103,14 @@ def test_the_hypervisors_steal_leaves_fewer_cores_and_auto_measures_it():
 def test_the_run_reports_the_hypervisors_steal():
     finals = {"channel": {"stats": {"steps": 10, "work_cpu_s": 0.01, "work_wall_s": 0.011}}, "_link": {}}
     world = {"clock_slips": [], "work_cpu_s": 0.01, "work_wall_s": 0.011}
-    calm = [(0, 0), (1, 1000), (2, 2000), (3, 3000)]
+    calm = list(enumerate([(0, 0), (1, 1000), (2, 2000), (3, 3000)], -1))
     r = timing_report(finals, world, 10, StepTiming().to_dict(), cores=2, runnable=[1], jiffies=calm)
     assert r["faithful"] and r["steal"] == {"share": 0.001, "p90": 0.001, "max": 0.001, "steps_high": 0,
-                                            "samples": 4}
-    stormy = [(0, 0), (1, 1000), (401, 2000), (402, 3000), None]  # one step lost 40 % to the hypervisor
+                                            "high_steps": [], "samples": 4}
+    stormy = list(enumerate([(0, 0), (1, 1000), (401, 2000), (402, 3000), None], -1))  # step 1 lost 40 %
     r = timing_report(finals, world, 10, StepTiming().to_dict(), cores=2, runnable=[1], jiffies=stormy)
     assert not r["faithful"] and "the hypervisor took 13.4 %" in r["reasons"][0] and "1 steps above 25 %" in \
-        r["reasons"][0] and r["steal"]["max"] == 0.4
+        r["reasons"][0] and r["steal"]["max"] == 0.4 and r["steal"]["high_steps"] == [1]
     # with dilation it is stated, not a verdict (wall transits are charged / K)
     r = timing_report(finals, world, 10, StepTiming(dilation=3.0).to_dict(), cores=2, runnable=[1], jiffies=stormy)
     assert r["faithful"] and r["steal"]["share"] == 0.134
@@ -212,6 +212,7 @@ def test_dilation_equals_lockstep_when_no_deadline_binds(tmp_path):
     assert dil["packets"]["attempted"] == lock["packets"]["attempted"]
     tm = dil["timing"]
     assert tm["dilation"] == 4.0 and tm["faithful"], tm
+    assert tm["steal"]["samples"] >= 2 and 0.0 <= tm["steal"]["share"] <= 1.0, tm["steal"]  # sampled every step
     assert {"world", "channel", "cloud", "edge"} <= set(tm["roles"])
     from mcap.reader import make_reader
 

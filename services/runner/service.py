@@ -283,7 +283,7 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
     launch = ServiceRun(cfg, run_dir, **launch_kwargs)
     cfg = launch.cfg  # (time_dilation resolved)
     runnable: list[int | None] = []  # runnable processes on the host, once per step (timing report)
-    jiffies: list = [cpu_jiffies()]  # the host's (steal, total) CPU time, at the start and once per step
+    jiffies: list = [(-1, cpu_jiffies())]  # (t, the host's (steal, total) CPU time): at the start, once a step
     report = None
     if metrics_port is not None:
         from services.runner.prometheus import RunMetrics
@@ -317,7 +317,7 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
             t = _drain(launch, finals, on_step, bar, recorder, timeout=0.1)
             if t is not None and t > last_t:
                 runnable.append(runnable_now())
-                jiffies.append(cpu_jiffies())
+                jiffies.append((t, cpu_jiffies()))
                 if faults is not None:  # once for every step, also those drained together with a later one
                     for done in range(last_t + 1, t + 1):
                         faults(launch, done)
@@ -346,7 +346,7 @@ def run_service(cfg: RunConfig, progress: bool = False, on_step: Callable | None
         world = finals["world"]["summary"]["world"]
         report = timing_report(finals, world, int(finals["world"]["summary"].get("steps", 0)),
                                timing_for(cfg).to_dict(), host_cores(), runnable, launch.dilation, warnings,
-                               jiffies + [cpu_jiffies()])
+                               jiffies)
     except BaseException:
         _close_metrics(launch, 0.0)
         raise

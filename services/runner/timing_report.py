@@ -69,24 +69,28 @@ def runnable_stats(samples: list[int | None]) -> dict:
 
 
 def steal_stats(jiffies: list) -> dict:
-    """The hypervisor's steal over the run from per-step :func:`scale_model.cpu_jiffies` samples
-    (``(steal, total)`` or None): its share of all CPU time, and per step between samples."""
+    """The hypervisor's steal over the run from per-step samples ``(t, cpu_jiffies())`` (the
+    first at the start, t = -1; a sample may be None): its share of all CPU time, and per step
+    between samples (``high_steps``: the first 50 steps above :data:`STEAL_STEP_HIGH`)."""
     from services.runner.scale_model import steal_share
 
-    pts = [j for j in jiffies if j is not None]
-    per = sorted(s for s in (steal_share(a, b) for a, b in zip(pts, pts[1:])) if s is not None)
-    share = steal_share(pts[0], pts[-1]) if len(pts) > 1 else None
+    pts = [(t, j) for t, j in jiffies if j is not None]
+    per = [(t, steal_share(a, b)) for (_, a), (t, b) in zip(pts, pts[1:])]
+    per = [(t, s) for t, s in per if s is not None]
+    share = steal_share(pts[0][1], pts[-1][1]) if len(pts) > 1 else None
     if share is None or not per:
-        return {"share": None, "p90": None, "max": None, "steps_high": 0, "samples": len(pts)}
-    return {"share": round(share, 4), "p90": round(per[int(0.9 * (len(per) - 1))], 4), "max": round(per[-1], 4),
-            "steps_high": sum(1 for s in per if s > STEAL_STEP_HIGH), "samples": len(pts)}
+        return {"share": None, "p90": None, "max": None, "steps_high": 0, "high_steps": [], "samples": len(pts)}
+    vals = sorted(s for _, s in per)
+    high = [t for t, s in per if s > STEAL_STEP_HIGH]
+    return {"share": round(share, 4), "p90": round(vals[int(0.9 * (len(vals) - 1))], 4), "max": round(vals[-1], 4),
+            "steps_high": len(high), "high_steps": high[:50], "samples": len(pts)}
 
 
 def timing_report(finals: dict, world: dict, steps: int, timing: dict, cores: int, runnable: list,
                   dilation: dict | None = None, warnings: list[str] | None = None,
                   jiffies: list | None = None) -> dict:
     """``timing``: the run's StepTiming as a dict (its fields stay at the top level); ``jiffies``:
-    per-step :func:`scale_model.cpu_jiffies` samples (the hypervisor's steal)."""
+    per-step ``(t, scale_model.cpu_jiffies())`` samples (the hypervisor's steal, :func:`steal_stats`)."""
     per_role = roles(finals, world, steps)
     run = runnable_stats(runnable)
     steal = steal_stats(jiffies or [])
