@@ -96,7 +96,7 @@ def test_the_hypervisors_steal_leaves_fewer_cores_and_auto_measures_it():
     assert scale_model.steal_share((10, 1000), (10, 1000)) is None and scale_model.steal_share(None, (1, 2)) is None
     before = set(psutil.Process().children(recursive=True))
     share = scale_model.host_steal(seconds=0.3)
-    assert 0.0 <= share <= scale_model.STEAL_MAX
+    assert 0.0 <= share <= scale_model.STEAL_CAP
     assert set(psutil.Process().children(recursive=True)) <= before  # every spinner stopped
 
 

@@ -89,7 +89,7 @@ def steal_share(before: tuple[int, int] | None, after: tuple[int, int] | None) -
 # ``auto`` measures the steal with every core busy for this long (steal shows only under load:
 # measured on this 2-core host, 0-1 % idle, 11-12.5 % with both cores busy)
 STEAL_PROBE_S = 1.5
-STEAL_MAX = 0.9  # a host that keeps more than this gives the run nothing to plan with
+STEAL_CAP = 0.9  # the most steal the model counts: the run keeps at least a tenth of each core
 
 
 def host_steal(seconds: float = STEAL_PROBE_S, cores: int | None = None) -> float:
@@ -108,7 +108,7 @@ def host_steal(seconds: float = STEAL_PROBE_S, cores: int | None = None) -> floa
         for k in kids:
             k.kill()
             k.wait()
-    return min(STEAL_MAX, share or 0.0)
+    return min(STEAL_CAP, share or 0.0)
 
 
 def background_load(samples: int = 5, interval_s: float = 0.02) -> float:
@@ -211,7 +211,7 @@ def predict(agents: int, edge_processes: int, tpkt: float, cores: int, backgroun
     ``steal``: the share of each core the hypervisor takes under load (:func:`host_steal`)."""
     cpu = role_cpu_ms(agents, edge_processes)
     cpu["edge"] += max(0.0, float(edge_extra))
-    left = 1.0 - min(STEAL_MAX, max(0.0, float(steal)))  # of each core, what the run gets
+    left = 1.0 - min(STEAL_CAP, max(0.0, float(steal)))  # of each core, what the run gets
     c_eff = effective_cores(cores, background) * left
     c_edges = effective_cores(cores, background / EDGE_WEIGHT) * left  # the edges' share beside the background
     fanout = edge_processes * cpu["edge"] / c_edges + (cpu["router"] + cpu["world"]) / c_eff

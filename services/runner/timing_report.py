@@ -126,7 +126,8 @@ def timing_report(finals: dict, world: dict, steps: int, timing: dict, cores: in
     except OSError:
         load = None
     return {**timing, "faithful": not reasons, "reasons": reasons, "roles": per_role, "cores": cores,
-            "runnable": run, "steal": steal, "runnable_per_core": round(run["mean"] / cores, 3) if run["mean"] is not None else None,
+            "runnable": run, "steal": steal,
+            "runnable_per_core": round(run["mean"] / cores, 3) if run["mean"] is not None else None,
             "clock_slips": slips, "dilation_misses": misses,
             "ul_in_grace": int(finals.get("channel", {}).get("stats", {}).get("ul_in_grace", 0)), "load_avg": load,
             "time_dilation": dilation, "warnings": list(warnings or [])}
