@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from services.bus.inbox import StepInbox
+from services.bus.inbox import LATE, StepInbox
 from services.bus.keys import edge_partition
 from services.bus.node import Node
 from services.bus.schemas import Kind
@@ -58,6 +58,7 @@ class ChannelLoop:
         from .core import ChannelCore
 
         self.node, self.keys, self.cfg, self.timing = node, node.keys, cfg, timing
+        self.base_timing = timing  # (adaptive dilation: each step's K comes with its state)
         self.core = ChannelCore(grid, cfg, hidden_dim=hidden_dim, defer_dl=defer_dl)
         parts = edge_partition(cfg.agents, cfg.edge_processes)
         self.edge_of = np.zeros(cfg.agents, np.int64)
@@ -106,7 +107,23 @@ class ChannelLoop:
             if msg["cmd"] == "quit":
                 raise _Quit
             return
-        self.inbox.put(kind, int(msg.get("t", -1)), (msg, recv_ns))
+        t = int(msg.get("t", -1))
+        if self.inbox.put(kind, t, (msg, recv_ns)) == LATE and kind == Kind.ULB:
+            self._ul_after_step(t, msg, recv_ns)
+
+    def _ul_after_step(self, t: int, msg: dict, recv_ns: int) -> None:
+        """A UL batch that came after its step had closed altogether (its DLs were sent): its
+        packets never reached the air in time, and its step is a late one. Counted here (that
+        step's record has gone out, so they are in the run's totals, not its per-step counts)."""
+        n = len(msg.get("packets") or ())
+        if not n:
+            return
+        self.stats["ul_after_step"] = self.stats.get("ul_after_step", 0) + n
+        if t not in self.stats["late_steps"]:
+            self.stats["late_steps"].append(t)
+            self.stats["ul_late_steps"] += 1
+        if self.timing.emulated and self.timing.on_time(self._arrival(msg, recv_ns) + self.timing.air_s, "ul"):
+            self.stats["dilation_misses"] += 1
 
     # ------------------------------------------------------------------ stages
     def _state(self) -> tuple[int, int, set[int]]:
@@ -116,8 +133,12 @@ class ChannelLoop:
         inbox.wait_until(None, lambda: inbox.earliest(Kind.STATE) is not None, self._pump)
         t = inbox.earliest(Kind.STATE)
         st, recv_ns = inbox.take(Kind.STATE, t)
-        self._late_dl_plan()
+        self._late_dl_plan()  # (at the last step's K)
+        if self._prev_t is not None:  # UL batches of the last step that came after its DLs went out
+            for msg, recv in inbox.take_all(Kind.ULB, self._prev_t):
+                self._ul_after_step(self._prev_t, msg, recv)
         inbox.begin(t)
+        self.timing = self.base_timing.at(st.get("dilation"))
         t0 = int(st["t0"])
         if self.timing.emulated:  # the state left the world at the step's start (emulated 0)
             self.clock.begin(t, self.timing.arrival_s(0.0, t0, recv_ns), self.timing.tpkt)
@@ -233,7 +254,7 @@ class ChannelLoop:
         sent = time.time_ns()
         emulated = self.timing.emulated
         sent_emu = self.clock.now
-        emu = {"emu_s": sent_emu} if emulated else {}
+        emu = {"emu_s": sent_emu, "dilation": self.timing.dilation} if emulated else {}
         self.node.publish(self.keys.ulrx, Kind.ULRX, t=t, packets=delivered, answer=answer, sent_ns=sent, **emu)
         cloud_deadline = self.timing.deadline_ns(t0, "cloud")
         dl_packets = scores = None

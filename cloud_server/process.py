@@ -74,7 +74,8 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
             stats["work_wall_s"] += time.perf_counter() - c0
             stats["fields_cpu_s"] += cpu
             if emulated:  # sent at the step's start (t0; emulated 0)
-                fields_ready[int(msg["t"])] = timing.arrival_s(0.0, int(msg.get("t0", recv_ns)), recv_ns) + cpu
+                fields_ready[int(msg["t"])] = timing.at(msg.get("dilation")).arrival_s(
+                    0.0, int(msg.get("t0", recv_ns)), recv_ns) + cpu
         for t in inbox.ready(Kind.ULRX, Kind.GOALS):
             m, goals = inbox.take(Kind.ULRX, t), np.asarray(inbox.take(Kind.GOALS, t)["goals"], np.int64)
             inbox.begin(t)
@@ -93,7 +94,8 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
             if emulated:  # the plan starts when the delivered UL arrives (the goals came at the step's start)
                 compute = cpu
                 recv = m["_recv_ns"]
-                ul_at = timing.arrival_s(float(m.get("emu_s", 0.0)), int(m.get("sent_ns", recv)), recv)
+                ul_at = timing.at(m.get("dilation")).arrival_s(float(m.get("emu_s", 0.0)), int(m.get("sent_ns", recv)),
+                                                               recv)
                 clock.begin(t, max(ul_at, fields_ready.pop(t, 0.0)), timing.tpkt)
                 for old in [k for k in fields_ready if k < t]:  # steps whose UL never came
                     del fields_ready[old]

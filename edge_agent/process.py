@@ -45,7 +45,7 @@ LIVE_POLL_S = POLL_S  # lockstep d2d wait: how often an edge re-checks which nee
 
 class _Step:
     __slots__ = ("t", "t0", "obs", "local", "compute", "stage", "deadline", "hidden", "heard", "granted",
-                 "needed", "sources", "granted_ns", "ul_hidden", "intents")
+                 "needed", "sources", "granted_ns", "ul_hidden", "intents", "load")
 
     def __init__(self, t, t0, obs, local, compute, hidden=None, ul_hidden=None, intents=None):
         self.t, self.t0, self.obs, self.local, self.compute = t, t0, obs, local, compute
@@ -59,6 +59,7 @@ class _Step:
         self.needed = None  # ids of granted agents' FOV peers hosted elsewhere
         self.sources: set[int] = set()  # the edges hosting them
         self.granted_ns = 0
+        self.load = 0.0  # (time dilation) the worst wall load of the step's stages (StepTiming.wall_load)
 
 
 class EdgeLoop:
@@ -72,6 +73,7 @@ class EdgeLoop:
         self.node, self.keys = node, node.keys
         self.edge_index, self.controller, self.grid, self.seed = edge_index, controller, grid, seed
         self.timing, self.has_cloud, self.cloud_mode = timing, has_cloud, cloud_mode
+        self.base_timing = timing  # (adaptive dilation: each step's K comes with its observations)
         self.hosted = set(range(agent_ids.start, agent_ids.stop))
         # d2d only where there is a hidden state to hear and a UL to put it in.
         self.ul_content, self.sender_hidden = ul_content, bool(sender_hidden)
@@ -141,6 +143,7 @@ class EdgeLoop:
         if self.cur is not None:  # a newer step began before this one closed
             self._close_missing(newer=True)
         self.inbox.begin(t)
+        self.timing = self.base_timing.at(msg.get("dilation"))
         t0 = int(msg["t0"])
         self.stats["obs_latency_s"].append((msg["_recv_ns"] - t0) / 1e9)
         obs = msg["obs"]
@@ -269,8 +272,11 @@ class EdgeLoop:
                              self.sender_hidden)
         self.clock.charge(time.thread_time() - cpu0)
         emu = {"emu_s": self.clock.now} if self.timing.emulated else {}
+        sent = time.time_ns()
         self.node.publish(self.keys.ulb(self.edge_index), Kind.ULB, t=st.t, edge=self.edge_index, packets=pk,
-                          sent_ns=time.time_ns(), **emu)
+                          sent_ns=sent, **emu)
+        if self.timing.emulated:
+            st.load = max(st.load, self.timing.wall_load(st.t0, sent, self.clock.now, "ul"))
         self.stats["ul_sent"] += len(pk)
         st.stage = "dl"
         st.deadline = self.timing.deadline_ns(st.t0, "dl")
@@ -285,7 +291,8 @@ class EdgeLoop:
         st = self.cur
         if kind == Kind.GRANTS and st.stage == "grants":
             if self.timing.emulated:
-                self.clock.arrive(self._arrival(msg))
+                at = self.clock.arrive(self._arrival(msg))
+                st.load = max(st.load, self.timing.wall_load(st.t0, msg["_recv_ns"], at, "ul"))
             granted = np.isin(st.obs.agent_ids, np.asarray(msg["ul_ids"], np.int64))
             if not granted.any():
                 self._finish(st, st.local)
@@ -306,7 +313,9 @@ class EdgeLoop:
             arrive = max(int(msg.get("deliver_ns", recv)), recv)
             self.stats["dl_latency_s"].append((recv - int(msg.get("sent_ns", recv))) / 1e9)
             if self.timing.emulated:
-                late = not self.timing.on_time(self.clock.arrive(self._arrival(msg)), "dl")
+                at = self.clock.arrive(self._arrival(msg))
+                st.load = max(st.load, self.timing.wall_load(st.t0, recv, at, "dl"))
+                late = not self.timing.on_time(at, "dl")
             else:
                 late = st.deadline is not None and arrive > st.deadline
             if late:
@@ -327,6 +336,7 @@ class EdgeLoop:
         st = self.cur
         if self.timing.emulated and not newer:  # the wall deadline passed: so did the emulated one
             self._wall_closed = (st.t, st.stage)
+            st.load = 1.0  # the wall window ran out
             self.clock.arrive(self.timing.deadline_s({"grants": "ul"}.get(st.stage, st.stage)))
         if st.stage == "d2d" and not newer:  # d2d deadline: the UL goes out, unheard peers as zeros
             self._send_ul(st)
@@ -342,12 +352,15 @@ class EdgeLoop:
         actions = core.select(self.seed, st.obs, logits, self.controller.sample)
         self.clock.charge(time.thread_time() - cpu0)
         emu = {"emu_s": self.clock.now} if self.timing.emulated else {}
+        sent = time.time_ns()
+        if self.timing.emulated:
+            emu["wall_load"] = round(max(st.load, self.timing.wall_load(st.t0, sent, self.clock.now, "intent")), 4)
         if ul_late:
             emu["ul_late"] = ul_late
         self.node.publish(self.keys.intent(self.edge_index), Kind.INTENT, t=st.t, edge=self.edge_index,
                           ids=st.obs.agent_ids, actions=actions,
                           dl_ok=dl_ok if dl_ok is not None else _NO_IDS, compute_s=st.compute, dl_late=dl_late,
-                          sent_ns=time.time_ns(), **emu)
+                          sent_ns=sent, **emu)
         self.stats["compute_s"].append(st.compute)
         self.stats["steps"] += 1
         self.cur = None

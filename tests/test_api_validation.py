@@ -74,6 +74,8 @@ BAD_CONFIGS = [
     ({"edge_processes": 9, "agents": 4}, "edge_processes", None),
     ({"radio": {"no_such_param": 1}}, "radio.no_such_param", "unknown"),
     ({"ul_content": "hidden"}, "ul_content", None),
+    ({"adaptive_dilation": "yes"}, "adaptive_dilation", None),
+    ({"adaptive_dilation": True, "mode": "service"}, "adaptive_dilation", "needs time_dilation"),
     ({"odrm_budget": "cpu"}, "odrm_budget", None),
     ({"odrm_expansions": 0}, "odrm_expansions", None),
     ({"odrm_expansions": -5}, "odrm_expansions", None),

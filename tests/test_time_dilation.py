@@ -317,3 +317,115 @@ def test_cpu_burn_at_k1(tmp_path, burn_controller):
     if late:  # one preemption on a shared box can cost one step's window at K = 1; a real overrun repeats
         below, late = _burn_run(tmp_path, "below-again", BELOW_MS, 1.0)
     assert late == 0, (below["deadline_breakdown"], below["timing"])
+
+
+# ------------------------------------------------------------------ adaptive dilation
+def test_wall_load_is_the_share_of_emulated_slack_the_wall_clock_used():
+    tm = StepTiming(tpkt=0.1, dilation=10.0)
+    t0 = 0
+    # emulated 3 ms into the step; wall 150 ms of the UL's 300 ms wall window
+    assert tm.wall_load(t0, 150_000_000, 0.003, "ul") == pytest.approx((0.15 - 0.03) / (0.3 - 0.03))
+    assert tm.wall_load(t0, 1_000_000, 0.003, "ul") == 0.0  # the wall behind the emulated clock: no load
+    assert tm.wall_load(t0, 10**9, 0.031, "ul") == 0.0  # late on the emulated clock: no K would help
+    assert tm.at(12.5).k == 12.5 and tm.at(None) is tm and tm.at("x") is tm and tm.at(float("nan")) is tm
+    assert StepTiming().at(3.0).dilation is None  # no dilation: no K to take
+
+
+def test_governor_raises_at_once_and_falls_back_slowly_never_below_its_floor():
+    from services.bus.timing import DilationGovernor as G
+
+    g = G(floor=10.0, cap=40.0)
+    assert [g.update(x) for x in (0.2, 0.5, 0.69)] == [10.0, 10.0, 10.0]  # below RAISE: unchanged
+    assert g.update(0.9) == 20.0  # 10 x 0.9 / 0.45
+    assert g.update(3.0) == 40.0  # capped
+    assert g.update(float("nan")) == 40.0 and g.raised == 2
+    ks = [g.update(0.1) for _ in range(G.CALM_STEPS * 12)]
+    assert ks[G.CALM_STEPS - 2] == 40.0 and ks[G.CALM_STEPS - 1] == 36.0  # CALM_STEPS calm steps: one FALL
+    assert ks == sorted(ks, reverse=True) and ks[-1] == 10.0 and min(ks) == 10.0  # down to the floor, not below
+    g2 = G(floor=10.0, cap=40.0)
+    for _ in range(G.CALM_STEPS - 1):
+        g2.update(0.1)
+    g2.update(0.5)  # one busier step (still below RAISE) resets the calm count
+    assert g2.update(0.1) == 10.0 and g2.lowered == 0
+    # the same loads, the same K's (no clock inside)
+    loads = [0.1, 0.8, 0.3, 1.2, 0.05] * 50
+    a, b = G(5.0, 20.0), G(5.0, 20.0)
+    assert [a.update(x) for x in loads] == [b.update(x) for x in loads]
+
+
+def test_adaptive_dilation_config_and_flags():
+    assert RunConfig(mode="service", time_dilation="auto").validate().adapts_dilation
+    assert not RunConfig(mode="service", time_dilation=4.0).validate().adapts_dilation
+    assert RunConfig(mode="service", time_dilation=4.0, adaptive_dilation=True).validate().adapts_dilation
+    assert not RunConfig(mode="service", time_dilation="auto", adaptive_dilation=False).validate().adapts_dilation
+    with pytest.raises(ConfigError, match="^adaptive_dilation: needs time_dilation"):
+        RunConfig(mode="service", adaptive_dilation=True).validate()
+    with pytest.raises(ConfigError, match="^adaptive_dilation: must be"):
+        RunConfig(mode="service", time_dilation=2.0, adaptive_dilation="yes").validate()
+    r = run_cdc("run", "--mode", "service", "--adaptive-dilation", "--steps", "1")
+    assert r.returncode != 0 and "error: adaptive_dilation: needs" in r.stderr.strip().splitlines()[-1], r.stderr
+
+
+SLEEP_MODULE = '''
+import os
+import time
+
+from cloud_server.pibt_controller import PibtController
+from edge_agent.local_astar import LocalAStar
+from services.runner.controllers import ControllerSpec
+
+
+class SleepAStar(LocalAStar):
+    """local-astar after CDC_TEST_SLEEP_MS of wall time with no CPU: what a descheduled robot
+    process (another process's turn on a shared core, the hypervisor's steal) looks like."""
+    name = "sleep-astar"
+
+    def act(self, obs):
+        time.sleep(float(os.environ["CDC_TEST_SLEEP_MS"]) / 1e3)
+        return super().act(obs)
+
+
+SLEEP = ControllerSpec("sleep-pibt", SleepAStar, lambda: PibtController, "PIBT over edges that sleep each step")
+'''
+
+
+@pytest.fixture
+def sleep_controller(tmp_path, monkeypatch):
+    site = tmp_path / "site-sleep"
+    site.mkdir()
+    (site / "cdc_sleep_plugin.py").write_text(SLEEP_MODULE)
+    info = site / "cdc_sleep_plugin-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: cdc_sleep_plugin\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[{PLUGIN_GROUP}]\nsleep-pibt = cdc_sleep_plugin:SLEEP\n")
+    monkeypatch.syspath_prepend(str(site))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(site), os.environ.get("PYTHONPATH")) if p))
+    monkeypatch.setenv("CDC_TEST_SLEEP_MS", "45")
+    monkeypatch.setattr(CONTROLLERS, "_entry_points", None)
+    monkeypatch.setattr(CONTROLLERS, "_plugins", {})
+    return monkeypatch
+
+
+def test_adaptive_k_rises_when_the_wall_fan_out_outgrows_its_window(tmp_path, sleep_controller):
+    """Edges lose 45 ms of wall time per step without using CPU: on time on the emulated clock,
+    past the UL's 30 ms wall window at K = 1. A fixed K = 1 loses the exchange every step (not
+    faithful); adaptive K rises after the first step that shows it and every later step's
+    exchange goes through."""
+    cfg = dict(CFG, controller="sleep-pibt", steps=30)
+    fixed = run_service(RunConfig(**cfg, time_dilation=1.0), run_dir=tmp_path / "fixed")
+    assert fixed["timing"]["dilation_misses"] > 0 and not fixed["timing"]["faithful"], fixed["timing"]
+    assert sum(r["connected"] == cfg["agents"] for r in fixed["series"]) <= 2, fixed["series"]
+    ad = run_service(RunConfig(**cfg, time_dilation=1.0, adaptive_dilation=True), run_dir=tmp_path / "adaptive")
+    a = ad["timing"]["adaptive"]
+    assert a["k_start"] == 1.0 and 2.0 <= a["k_max"] <= 4.0 and a["raised"] >= 1, a
+    assert a["steps_above_start"] >= cfg["steps"] - 2 and a["wall_load"]["max"] >= 1.0, a  # rose after step 0
+    assert all(r["connected"] == cfg["agents"] for r in ad["series"][2:]), ad["series"]
+    assert ad["deadline_misses"] <= 2, (ad["deadline_breakdown"], ad["timing"])
+    assert ad["timing"]["roles"] and "adaptive" in badge_line(ad["timing"])
+
+
+def badge_line(timing):
+    from services.runner.timing_report import badge
+
+    timing = dict(timing, faithful=True)  # (the badge's K part, whatever the verdict)
+    return badge(timing)

@@ -148,8 +148,9 @@ def obs_row_dtype(fov_shape) -> np.dtype:
     return dt
 
 
-def encode_obs_batch(t: int, t0: int, obs, parts) -> list[bytes]:
-    """One ``obs`` message per contiguous block of agents (``parts``: ranges over ``obs`` rows)."""
+def encode_obs_batch(t: int, t0: int, obs, parts, dilation: float | None = None) -> list[bytes]:
+    """One ``obs`` message per contiguous block of agents (``parts``: ranges over ``obs`` rows);
+    ``dilation``: the step's K (time dilation), carried as ``dilation``."""
     fov_shape = list(obs.fov.shape[1:])
     rows = np.empty(obs.n, obs_row_dtype(fov_shape))
     rows["id"], rows["pos"], rows["goal"] = obs.agent_ids, obs.positions, obs.goals
@@ -162,9 +163,11 @@ def encode_obs_batch(t: int, t0: int, obs, parts) -> list[bytes]:
     out = []
     for r in parts:
         a, b = int(ptr[r.start]), int(ptr[r.stop])
-        out.append(msgpack.packb({"v": VERSION, "k": Kind.OBS, "t": int(t), "t0": int(t0), "fov_shape": fov_shape,
-                                  "rows": rows[r.start:r.stop].tobytes(), "peers": peers[a:b].tobytes()},
-                                 use_bin_type=True))
+        m = {"v": VERSION, "k": Kind.OBS, "t": int(t), "t0": int(t0), "fov_shape": fov_shape,
+             "rows": rows[r.start:r.stop].tobytes(), "peers": peers[a:b].tobytes()}
+        if dilation is not None:
+            m["dilation"] = float(dilation)
+        out.append(msgpack.packb(m, use_bin_type=True))
     return out
 
 

@@ -25,11 +25,19 @@ clock: each message carries ``emu_s``, the emulated time (seconds since the step
 which it was sent; it arrives at ``emu_s + wall transit / K`` (+ ``air_s`` on the air), and a
 role's own work moves its clock on by the CPU time that work took (:class:`EmuClock`), whatever
 the wall time was. ``dilation=None``: no emulated clock, deadlines on wall time (as before).
+
+Adaptive dilation (``time_dilation`` "auto"): K may change from one step to the next
+(:class:`DilationGovernor`, run by the world). Step t's K travels in its messages (``dilation``
+in ``obs``, ``state``, ``goals`` and the channel's delivered UL), and each role judges step t
+with :meth:`StepTiming.at` that K. The emulated outcome does not depend on K (compute is CPU
+time, transits are divided by K); K only decides how wide the wall windows are.
 """
 from __future__ import annotations
 
+import math
 import time
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -59,6 +67,29 @@ class StepTiming:
         """One step in wall nanoseconds."""
         return int(self.tpkt * self.k * 1e9)
 
+    def at(self, dilation) -> "StepTiming":
+        """This timing at the step's K (adaptive dilation: K carried by the step's messages); self
+        without dilation or where the message carries none."""
+        if self.dilation is None or dilation is None or dilation == self.dilation:
+            return self
+        try:
+            k = float(dilation)
+        except (TypeError, ValueError):
+            return self  # (a malformed K in a message: the role's own K, as without one)
+        return replace(self, dilation=k) if 0 < k < math.inf else self
+
+    def wall_load(self, t0_ns: int, at_ns: int, emu_s: float, which: str) -> float:
+        """How much of a deadline's emulated slack the wall clock used up: ``(w - e) / (d - e)``
+        with ``w`` the wall time since ``t0`` and ``e`` the emulated time, both as shares of the
+        step, ``d`` the deadline's share. 1 means the message met the wall window's end while it
+        was on time on the emulated clock (a dilation miss); a message already late on the
+        emulated clock (a real miss, whatever K) counts 0: a wider window would not save it."""
+        d, e = getattr(self, which), emu_s / self.tpkt
+        if e >= d:
+            return 0.0
+        w = (at_ns - t0_ns) / 1e9 / (self.tpkt * self.k)
+        return max(0.0, (w - e) / (d - e))
+
     def deadline_ns(self, t0_ns: int, which: str) -> int | None:
         """The wall-clock deadline of ``which`` (stretched by K under dilation); None in lockstep."""
         if self.lockstep:
@@ -80,6 +111,53 @@ class StepTiming:
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in ("tpkt", "d2d", "ul", "cloud", "dl", "intent", "air_s", "lockstep",
                                               "dilation")}
+
+
+class DilationGovernor:
+    """Adaptive K for ``time_dilation`` "auto" (docs/scale.md "Adaptive dilation"). Fed each
+    step's worst :meth:`StepTiming.wall_load` over every role that reports one, it returns the
+    next step's K:
+
+    - a load above :data:`RAISE` raises K at once so that that load would have been
+      :data:`TARGET` (the wall share of a fan-out scales as 1/K), never above ``cap``;
+    - :data:`CALM_STEPS` steps in a row below :data:`CALM` lower K by :data:`FALL`, never below
+      ``floor`` (the K auto started from).
+
+    A pure function of the loads it was fed (no clock): two runs fed the same loads pick the same
+    K's. K is a multiple of ``step``."""
+
+    RAISE = 0.7
+    TARGET = 0.45
+    CALM = 0.3
+    CALM_STEPS = 100
+    FALL = 0.9
+
+    def __init__(self, floor: float, cap: float, step: float = 0.5):
+        self.floor, self.cap, self.step = float(floor), max(float(floor), float(cap)), float(step)
+        self.k = self.floor
+        self.calm: deque[float] = deque(maxlen=self.CALM_STEPS)
+        self.raised = self.lowered = 0
+
+    def _round(self, k: float, up: bool) -> float:
+        q = k / self.step
+        q = math.ceil(q - 1e-9) if up else math.floor(q + 1e-9)
+        return min(self.cap, max(self.floor, q * self.step))
+
+    def update(self, load: float) -> float:
+        load = float(load) if load == load else 1.0  # (a NaN load is treated as a full window)
+        if load > self.RAISE:
+            k = self._round(self.k * load / self.TARGET, up=True)
+            if k > self.k:
+                self.k, self.raised = k, self.raised + 1
+            self.calm.clear()
+            return self.k
+        self.calm.append(load)
+        if len(self.calm) == self.CALM_STEPS and max(self.calm) < self.CALM and self.k > self.floor:
+            k = self._round(self.k * self.FALL, up=False)
+            if k < self.k:
+                self.k, self.lowered = k, self.lowered + 1
+            self.calm.clear()
+        return self.k
 
 
 class EmuClock:

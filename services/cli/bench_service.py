@@ -13,7 +13,8 @@ def bench_service(args) -> int:
     check_counts(args.ref_rounds, args.floor_steps, args.compare_steps, args.batch_seeds)
     cfg = RunConfig(mode="service", map=args.map, agents=args.agents, steps=args.steps, seed=args.seed,
                     controller=args.controller, edge_processes=args.edge_processes, tpkt=args.tpkt,
-                    maps_dir=args.maps_dir, time_dilation=args.time_dilation).validate()
+                    maps_dir=args.maps_dir, time_dilation=args.time_dilation,
+                    adaptive_dilation=args.adaptive_dilation).validate()
     row = soak(cfg, args.ref_rounds, args.floor_steps, args.floor_bus, args.compare_controller, args.compare_steps,
                batch_ul=args.batch_ul, batch_seeds=args.batch_seeds)
     if args.json:
@@ -46,6 +47,8 @@ def add_bench_service(bsub) -> None:
     p.add_argument("--compare-steps", type=int, default=200)
     p.add_argument("--time-dilation", default=None, metavar="K|auto",
                    help="emulated clock K x slower than wall time, compute charged as CPU time (docs/scale.md)")
+    p.add_argument("--adaptive-dilation", action=argparse.BooleanOptionalAction, default=None,
+                   help="K may rise from its start step by step (default: on for auto, off for a K)")
     p.add_argument("--batch-ul", action=argparse.BooleanOptionalAction, default=True,
                    help="also run batch mode at the same settings: UL attempts per step side by side")
     p.add_argument("--batch-seeds", type=int, default=0,

@@ -58,6 +58,11 @@ class RunConfig:
     # accounting (docs/scale.md "Time dilation"); "auto": K from the scale model and this host;
     # None: no emulated clock (deadlines on wall time).
     time_dilation: float | str | None = None
+    # Service mode, with time_dilation: whether K may change from step to step (the world's
+    # DilationGovernor, docs/scale.md "Adaptive dilation"): it rises from the K given or picked
+    # when the host's fan-out outgrows its wall windows and falls back when calm. None: on for
+    # "auto", off for a number K.
+    adaptive_dilation: bool | None = None
     # Output.
     record: str | None = None
     # Service mode: also record every raw bus message as /bus/<key> (off: /world/*, /mac/*, /faults only;
@@ -135,6 +140,10 @@ class RunConfig:
         if self.tpkt <= 0 or self.tpkt != self.tpkt:
             raise ConfigError(f"tpkt: must be a positive number of seconds, got {self.tpkt}")
         self.time_dilation = check_time_dilation(self.time_dilation)
+        if self.adaptive_dilation is not None and not isinstance(self.adaptive_dilation, bool):
+            raise ConfigError(f"adaptive_dilation: must be true, false or null, got {self.adaptive_dilation!r}")
+        if self.adaptive_dilation and self.time_dilation is None:
+            raise ConfigError("adaptive_dilation: needs time_dilation (a K to start from, or 'auto')")
         if self.tau_ms <= 0:
             raise ConfigError(f"tau_ms: must be positive, got {self.tau_ms}")
         try:
@@ -155,6 +164,15 @@ class RunConfig:
         if self.time_dilation == "auto":
             raise ConfigError("time_dilation: 'auto' is resolved by the service launcher")
         return float(self.time_dilation)
+
+    @property
+    def adapts_dilation(self) -> bool:
+        """Whether the world adapts K from step to step (``adaptive_dilation``, None: "auto")."""
+        if self.time_dilation is None or self.lockstep:
+            return False
+        if self.adaptive_dilation is None:
+            return self.time_dilation == "auto"
+        return bool(self.adaptive_dilation)
 
     def _c_ul(self, radio) -> int:
         """C_UL, the RB budget a DL budget may not exceed (K_o unless radio.c_ul sets it); an agent

@@ -48,6 +48,9 @@ def add_run_flags(p: argparse.ArgumentParser, mode_default: str = "batch") -> No
     p.add_argument("--time-dilation", default=None, metavar="K|auto",
                    help="service mode: emulated clock K x slower than wall time, compute charged as CPU time "
                         "(auto: K from the scale model and this host; docs/scale.md)")
+    p.add_argument("--adaptive-dilation", action=argparse.BooleanOptionalAction, default=None,
+                   help="service mode, with --time-dilation: K rises from its start when the host's fan-out "
+                        "outgrows the wall windows and falls back when calm (default: on for auto, off for a K)")
     p.add_argument("--record", default=None, metavar="PATH", help="write an MCAP recording")
     p.add_argument("--record-bus", action="store_true",
                    help="service mode: also record every raw bus message (/bus/<key>); default /world/*, /mac/*")
@@ -76,7 +79,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      odrm_expansions=getattr(args, "odrm_expansions", RunConfig.odrm_expansions),
                      tpkt=args.tpkt, lockstep=args.lockstep, edge_processes=args.edge_processes,
                      record=args.record, record_bus=args.record_bus,
-                     time_dilation=getattr(args, "time_dilation", None)).validate()
+                     time_dilation=getattr(args, "time_dilation", None),
+                     adaptive_dilation=getattr(args, "adaptive_dilation", None)).validate()
 
 
 def config_from_profile(path: str) -> RunConfig:

@@ -286,15 +286,16 @@ def resolve_time_dilation(cfg):
     if cfg.time_dilation is None or cfg.mode != "service":
         return cfg, None
     if cfg.time_dilation != "auto":
-        return cfg, {"requested": float(cfg.time_dilation), "k": float(cfg.time_dilation)}
+        return cfg, {"requested": float(cfg.time_dilation), "k": float(cfg.time_dilation),
+                     "adaptive": cfg.adapts_dilation}
     ul, extra, window = edge_window(cfg)  # before sampling the background: the probe itself is not background
     margin = window_margin(window)
     cores, background = host_cores(), background_load()
     steal = host_steal(cores=cores)  # after the background: its spinning children are not background
     k = auto_dilation(cfg.agents, cfg.edge_processes, cfg.tpkt, cores, background, ul=ul, edge_extra=extra,
                       margin=margin, steal=steal)
-    return dataclasses.replace(cfg, time_dilation=k), {
-        "requested": "auto", "k": k, "rule": f"smallest multiple of {K_STEP} (>= 1) putting the model's fan-out "
+    return dataclasses.replace(cfg, time_dilation=k, adaptive_dilation=cfg.adapts_dilation), {
+        "requested": "auto", "k": k, "adaptive": cfg.adapts_dilation, "rule": f"smallest multiple of {K_STEP} (>= 1) putting the model's fan-out "
                                              f"within {MARGIN:g} of the UL window ({D2D_MARGIN:g} of the d2d window "
                                              f"where the edges exchange d2d: the fan-out must fit that window), the "
                                              f"UL path's wake-ups within {MARGIN:g} of the UL window and its step "

@@ -508,7 +508,9 @@ def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: ServiceRun) -> d
                                      "grants_late": int(ch.get("grants_late_steps", 0)),
                                      # edges that got their grants after the UL deadline and sent no UL
                                      "ul_not_sent": sum(int(f.get("stats", {}).get("ul_after_deadline", 0))
-                                                        for k, f in finals.items() if k.startswith("edge/"))}
+                                                        for k, f in finals.items() if k.startswith("edge/")),
+                                     # UL packets that reached the channel after their step's DLs went out
+                                     "ul_after_step": int(ch.get("ul_after_step", 0))}
     miss_steps = set(ch.get("late_steps", [])) | set(world.get("late_steps", []))
     summary["deadline_misses"] = max(summary["deadline_misses"], len(miss_steps))
     # Every intent an edge sent either arrived in time, arrived late, or is unaccounted for (a

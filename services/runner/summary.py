@@ -92,6 +92,11 @@ def format_summary(s: dict) -> str:
             if st.get("share") is not None else ""
         lines.append(f"  contention        runnable {r.get('mean')} on {tm.get('cores')} cores{steal}  "
                      f"cpu/wall ms per step: {roles}")
+        ad = tm.get("adaptive")
+        if ad:
+            lines.append(f"  dilation          K {ad['k_start']:g} -> max {ad['k_max']:g}, mean {ad['mean_k']:g}, "
+                         f"last {ad['k_final']:g} (rose {ad['raised']}x, fell {ad['lowered']}x; wall load p90 "
+                         f"{ad['wall_load']['p90']:g}, max {ad['wall_load']['max']:g})")
     lines.append(f"  wall              {s['wall_s']:.3f} s")
     return "\n".join(lines)
 

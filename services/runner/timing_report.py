@@ -18,7 +18,10 @@ have. Each run therefore measures that contention and states it:
   were on time on the emulated clock (K was too small for this host); and ``ul_in_grace``, UL
   batches that came after the UL's wall deadline but inside the grace the channel then gives
   them (channel_emulator/process.py): judged on the emulated clock, so no result moved, but a
-  sign that the host came close to K's limit.
+  sign that the host came close to K's limit;
+- with adaptive dilation, **K over the run** (``adaptive``: the K it started from, its median,
+  max and last, how often it rose and fell, and the per-step wall loads' p50 / p90 / max that
+  steered it; services/bus/timing.py DilationGovernor).
 
 Without dilation the deadlines are decided on wall time, so any of the first three makes the run
 unfaithful. With dilation the compute is charged as CPU time and the contention no longer decides
@@ -86,6 +89,20 @@ def steal_stats(jiffies: list) -> dict:
             "steps_high": len(high), "high_steps": high[:50], "samples": len(pts)}
 
 
+def adaptive_stats(dilation: dict | None) -> dict | None:
+    """K over an adaptive-dilation run (the world's ``dilation`` record), None for a fixed K."""
+    if not dilation or not dilation.get("k_steps"):
+        return None
+    ks, loads = sorted(dilation["k_steps"]), sorted(dilation.get("loads") or [0.0])
+    steps = dilation["k_steps"]
+    return {"k_start": steps[0], "k_median": ks[len(ks) // 2], "k_max": ks[-1], "k_final": steps[-1],
+            "floor": dilation.get("floor"), "cap": dilation.get("cap"), "raised": int(dilation.get("raised", 0)),
+            "lowered": int(dilation.get("lowered", 0)),
+            "steps_above_start": sum(1 for k in steps if k > steps[0]),
+            "mean_k": round(sum(steps) / len(steps), 3),
+            "wall_load": {"p50": loads[len(loads) // 2], "p90": loads[int(0.9 * (len(loads) - 1))], "max": loads[-1]}}
+
+
 def timing_report(finals: dict, world: dict, steps: int, timing: dict, cores: int, runnable: list,
                   dilation: dict | None = None, warnings: list[str] | None = None,
                   jiffies: list | None = None) -> dict:
@@ -98,13 +115,16 @@ def timing_report(finals: dict, world: dict, steps: int, timing: dict, cores: in
     misses = int(world.get("dilation_misses", 0)) + sum(
         int(f.get("stats", {}).get("dilation_misses", 0)) for k, f in finals.items()
         if k != "world" and not k.startswith("_") and isinstance(f, dict))
+    adaptive = adaptive_stats(world.get("dilation"))
     reasons: list[str] = []
     if timing.get("lockstep"):
         pass  # no deadlines: contention changes no result
     elif timing.get("dilation") is not None:
         if misses:
+            ks = f"K={timing['dilation']:g} is" if adaptive is None else \
+                f"K (adaptive, {adaptive['k_start']:g} to {adaptive['k_max']:g}) was at times"
             reasons.append(f"{misses} messages came after their wall-clock window though on time on the emulated "
-                           f"clock: K={timing['dilation']:g} is too small for this host")
+                           f"clock: {ks} too small for this host")
         if slips:
             reasons.append(f"{slips} clock slips (the world's step overran K x T_pkt of wall time)")
     else:
@@ -130,7 +150,7 @@ def timing_report(finals: dict, world: dict, steps: int, timing: dict, cores: in
             "runnable_per_core": round(run["mean"] / cores, 3) if run["mean"] is not None else None,
             "clock_slips": slips, "dilation_misses": misses,
             "ul_in_grace": int(finals.get("channel", {}).get("stats", {}).get("ul_in_grace", 0)), "load_avg": load,
-            "time_dilation": dilation, "warnings": list(warnings or [])}
+            "time_dilation": dilation, "adaptive": adaptive, "warnings": list(warnings or [])}
 
 
 def badge(timing: dict | None) -> str | None:
@@ -138,6 +158,8 @@ def badge(timing: dict | None) -> str | None:
     if not timing or "faithful" not in timing:
         return None
     k = timing.get("dilation")
-    head = f"faithful (K={k:g})" if timing["faithful"] and k is not None else "faithful" if timing["faithful"] \
+    a = timing.get("adaptive")
+    ks = f"K={k:g}" if not a or a["k_max"] == a["k_start"] else f"K={a['k_start']:g}-{a['k_max']:g} adaptive"
+    head = f"faithful ({ks})" if timing["faithful"] and k is not None else "faithful" if timing["faithful"] \
         else "NOT FAITHFUL (overloaded): " + "; ".join(timing["reasons"])
     return head

@@ -20,9 +20,9 @@ from services.bus import schemas
 from services.bus.inbox import CURRENT, LATE, POLL_S, StepInbox
 from services.bus.node import Node
 from services.bus.schemas import Kind
-from services.bus.timing import EmuClock, StepTiming, sleep_until
+from services.bus.timing import DilationGovernor, EmuClock, StepTiming, sleep_until
 from services.runner.batch import StepRecord, build_world
-from services.runner.config import RunConfig
+from services.runner.config import MAX_DILATION, RunConfig
 from services.runner.summary import Metrics
 from services.mapf.warmup import warmup
 
@@ -55,6 +55,13 @@ class WorldLoop:
 
     def __init__(self, node: Node, cfg: RunConfig, timing: StepTiming):
         self.node, self.keys, self.cfg, self.timing = node, node.keys, cfg, timing
+        # adaptive dilation: K per step from the governor (the step's messages carry it); the
+        # base timing's K is the floor it starts from
+        self.base_timing = timing
+        self.governor = DilationGovernor(timing.k, min(MAX_DILATION, ADAPT_CAP * timing.k)) \
+            if timing.emulated and cfg.adapts_dilation else None
+        self.k_steps: list[float] = []  # the K of every step (adaptive dilation)
+        self.loads: list[float] = []  # every step's worst wall load (adaptive dilation)
         self.grid, self.env = build_world(cfg, lean_cache=True)
         self.parts = edge_partition(cfg.agents, cfg.edge_processes)
         self.intents = _Intents(cfg.agents, timing)
@@ -89,7 +96,7 @@ class WorldLoop:
                 raise TimeoutError("world: no start message")
 
     def run(self, start_ns: int) -> dict:
-        self.start_ns = start_ns
+        self.start_ns = self.next_t0 = start_ns
         for t in range(self.cfg.steps):
             self._faults(t)
             t0, batch, msgs = self._clock(t)
@@ -119,16 +126,18 @@ class WorldLoop:
             t0 = time.time_ns()
             with self.work.work():
                 return (t0, *_encode_step(self.env, t, t0, self.parts))
-        t0 = self.start_ns + int(t * self.timing.tpkt * self.timing.k * 1e9)  # (k = 1 without dilation)
+        t0 = self.next_t0  # the last step's start + its K x tpkt (k = 1 without dilation)
         lag = time.time_ns() - t0
-        if lag > 0.25 * self.timing.tpkt * self.timing.k * 1e9:
+        if lag > 0.25 * self.timing.period_ns:
             # The previous step overran (or the start came late): run this step on a fresh
             # clock rather than with deadlines already in the past. Counted, never hidden.
             self.clock_slips.append({"t": t, "lag_ms": round(lag / 1e6, 2)})
             self.start_ns += lag
             t0 += lag
+        self.next_t0 = t0 + self.timing.period_ns
+        self.k_steps.append(self.timing.k)
         with self.work.work():
-            batch, msgs = _encode_step(self.env, t, t0, self.parts)
+            batch, msgs = _encode_step(self.env, t, t0, self.parts, self.timing.dilation)
         sleep_until(t0)
         return t0, batch, msgs
 
@@ -148,7 +157,7 @@ class WorldLoop:
     def _collect(self, t: int, t0: int) -> bool:
         """Wait for the step's intents; True when every live edge answered before the deadline."""
         intents = self.intents
-        intents.begin(t, self._live_edges())
+        intents.begin(t, self._live_edges(), t0)
 
         def wait(s: float) -> None:
             intents.complete.wait(s)
@@ -176,6 +185,8 @@ class WorldLoop:
     def _apply_step(self, t: int, t0: int, complete: bool, published_ns: int) -> None:
         env, parts = self.env, self.parts
         got, actions, connected, intent_ns, compute, dl_missed, ul_missed, late = self.intents.close()
+        if self.governor is not None:
+            self._adapt(complete)
         # The step's inputs are complete when the last intent arrived (not when this thread got
         # round to noticing); at a deadline, when the deadline passed.
         done_ns = max(intent_ns) if complete and intent_ns else time.time_ns()
@@ -191,6 +202,7 @@ class WorldLoop:
         self.overhead_s.append(max(0.0, busy - compute - (2 * self.timing.air_s if connected.any() else 0.0)))
         if missing or dl_missed or ul_missed or late or (self.clock_slips and self.clock_slips[-1]["t"] == t):
             self.miss_steps += 1
+        k_t = {"dilation": self.k_steps[-1], "wall_load": self.loads[-1]} if self.governor is not None else {}
         rec = StepRecord(info.t, info, env.pos.copy(), env.goals.copy(), env.episode.completed,
                          _LinkView(connected, {"connected": int(connected.sum())}), {"step": busy})
         self.metrics.add(rec)
@@ -199,9 +211,23 @@ class WorldLoop:
                           pos=env.pos, goals=env.goals, missing_intents=missing, step_s=busy,
                           events=info.events, wait=info.wait, actions=info.actions,
                           completed_ids=np.flatnonzero(info.completed).astype(np.int64),
-                          publish_ms=(published_ns - t0) / 1e6,
+                          publish_ms=(published_ns - t0) / 1e6, **k_t,
                           first_intent_ms=(min(intent_ns) - t0) / 1e6 if intent_ns else -1.0,
                           last_intent_ms=(max(intent_ns) - t0) / 1e6 if intent_ns else -1.0)
+
+    def _adapt(self, complete: bool) -> None:
+        """The next step's K from this step's worst wall load (the edges' stages and the world's
+        intents; a step whose intents did not all come in the wall window, or a dilation miss
+        since the last step, is a full window)."""
+        intents = self.intents
+        load = intents.load
+        misses = intents.dilation_misses
+        if not complete or misses > intents.misses_seen:
+            load = max(load, 1.0)
+        intents.misses_seen = misses
+        self.loads.append(round(load, 3))
+        self.timing = self.base_timing.at(self.governor.update(load))
+        intents.timing = self.timing
 
     def _finish(self) -> dict:
         env, intents, node = self.env, self.intents, self.node
@@ -213,18 +239,24 @@ class WorldLoop:
                             "last_error": node.last_error, "stopped": self.quit_requested,
                             "clock_slips": self.clock_slips, "dilation_misses": intents.dilation_misses,
                             "work_cpu_s": self.work.cpu_s, "work_wall_s": self.work.wall_s}
+        if self.governor is not None:
+            g = self.governor
+            summary["world"]["dilation"] = {"floor": g.floor, "cap": g.cap, "raised": g.raised, "lowered": g.lowered,
+                                            "k_steps": self.k_steps, "loads": self.loads}
         summary["series"] = self.metrics.series
         node.publish(self.keys.metrics, Kind.METRICS, t=env.t, source="world", final=True, summary=summary)
         return summary
 
 
-def _encode_step(env, t: int, t0: int, parts) -> tuple[list[bytes], tuple[bytes, bytes]]:
+def _encode_step(env, t: int, t0: int, parts, dilation: float | None = None
+                 ) -> tuple[list[bytes], tuple[bytes, bytes]]:
     """Step t's observations (one message per edge process), the task manager's ``goals`` and the
-    ground-truth ``state``."""
-    batch = schemas.encode_obs_batch(t, t0, env.observe(), parts)
-    goals = schemas.encode(Kind.GOALS, t=t, t0=t0, goals=env.goals)
+    ground-truth ``state``; each carries the step's K (``dilation``) under time dilation."""
+    k = {} if dilation is None else {"dilation": float(dilation)}
+    batch = schemas.encode_obs_batch(t, t0, env.observe(), parts, dilation)
+    goals = schemas.encode(Kind.GOALS, t=t, t0=t0, goals=env.goals, **k)
     state = schemas.encode(Kind.STATE, t=t, t0=t0, pos=env.pos, goals=env.goals, completed=env.episode.completed,
-                           done=False)
+                           done=False, **k)
     return batch, (goals, state)
 
 
@@ -238,6 +270,8 @@ def _quit_requested(node: Node) -> bool:
 
 
 STRAGGLER_WAIT_S = 1.0
+# adaptive dilation: K never rises above this many times the K it started from
+ADAPT_CAP = 4.0
 
 
 class _Intents:
@@ -251,6 +285,8 @@ class _Intents:
         # intents that came after the wall-clock window closed but were on time on the emulated
         # clock: the dilation K was too small for this host (the run's timing is not faithful)
         self.dilation_misses = 0
+        self.misses_seen = 0  # dilation misses already fed to the governor
+        self.t0 = 0
         self.lock = threading.Lock()
         self.complete = threading.Event()
         self.heard = threading.Event()  # a late intent of the last closed step came
@@ -273,10 +309,12 @@ class _Intents:
         self.arrival_s: list[float] = []  # emulated arrivals of the on-time intents (dilation only)
         self.compute = 0.0
         self.dl_missed = self.ul_missed = 0
+        self.load = 0.0  # the step's worst wall load (StepTiming.wall_load): the edges' and the intents'
 
-    def begin(self, t: int, expected: set[int]) -> None:
+    def begin(self, t: int, expected: set[int], t0: int = 0) -> None:
         with self.lock:
             self._reset()
+            self.t0 = t0
             self.inbox.begin(t)
             self.complete.clear()
             for msg, recv_ns in self.inbox.take_all(Kind.INTENT, t):
@@ -329,7 +367,10 @@ class _Intents:
         self.on_time_total += 1
         self.intent_ns.append(recv_ns)
         if self.timing.emulated:
-            self.arrival_s.append(self._emulated_arrival(msg, recv_ns))
+            at = self._emulated_arrival(msg, recv_ns)
+            self.arrival_s.append(at)
+            self.load = max(self.load, _reported_load(msg.get("wall_load")),
+                            self.timing.wall_load(self.t0, recv_ns, at, "intent"))
         self.compute = max(self.compute, float(msg.get("compute_s", 0.0)))
         self.dl_missed += int(msg.get("dl_late", 0))
         self.ul_missed += int(msg.get("ul_late", 0))
@@ -342,6 +383,16 @@ class _Intents:
             self._late_closed += late
             return (self.got, self.actions, self.connected, self.intent_ns, self.compute, self.dl_missed,
                     self.ul_missed, late)
+
+
+def _reported_load(value) -> float:
+    """An edge's reported wall load; anything but a finite number >= 0 counts as 0 (counted
+    nowhere else: it only steers K)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return 0.0
+    return v if 0.0 <= v < float("inf") else 0.0
 
 
 def _apply_intent(msg: dict, actions: np.ndarray, connected: np.ndarray) -> None:
