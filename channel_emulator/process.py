@@ -141,7 +141,7 @@ class ChannelLoop:
         self.timing = self.base_timing.at(st.get("dilation"))
         t0 = int(st["t0"])
         if self.timing.emulated:  # the state left the world at the step's start (emulated 0)
-            self.clock.begin(t, self.timing.arrival_s(0.0, t0, recv_ns), self.timing.tpkt)
+            self.clock.begin(t, self.timing.arrival_s(0.0, t0, int(st.get("_bus_ns", recv_ns))), self.timing.tpkt)
         with self.clock.work():
             ul_ids, ul_rbs = self.core.begin(t, np.asarray(st["pos"], np.int64))
         emu = {"emu_s": self.clock.now, "sent_ns": time.time_ns()} if self.timing.emulated else {}
@@ -211,7 +211,8 @@ class ChannelLoop:
 
     def _arrival(self, msg: dict, recv_ns: int) -> float:
         """A message's emulated arrival (time dilation; ``emu_s`` and ``sent_ns`` from its sender)."""
-        return self.timing.arrival_s(float(msg.get("emu_s", 0.0)), int(msg.get("sent_ns", recv_ns)), recv_ns)
+        return self.timing.arrival_s(float(msg.get("emu_s", 0.0)), int(msg.get("sent_ns", recv_ns)),
+                                     int(msg.get("_bus_ns", recv_ns)))
 
     def _late_dl_plan(self) -> None:
         """(Time dilation) the last step's DL batch from the cloud, if it came after its wall

@@ -75,7 +75,7 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
             stats["fields_cpu_s"] += cpu
             if emulated:  # sent at the step's start (t0; emulated 0)
                 fields_ready[int(msg["t"])] = timing.at(msg.get("dilation")).arrival_s(
-                    0.0, int(msg.get("t0", recv_ns)), recv_ns) + cpu
+                    0.0, int(msg.get("t0", recv_ns)), int(msg.get("_bus_ns", recv_ns))) + cpu
         for t in inbox.ready(Kind.ULRX, Kind.GOALS):
             m, goals = inbox.take(Kind.ULRX, t), np.asarray(inbox.take(Kind.GOALS, t)["goals"], np.int64)
             inbox.begin(t)
@@ -93,7 +93,7 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
             emu = {}
             if emulated:  # the plan starts when the delivered UL arrives (the goals came at the step's start)
                 compute = cpu
-                recv = m["_recv_ns"]
+                recv = int(m.get("_bus_ns", m["_recv_ns"]))  # (transport ends where the router passed it on)
                 ul_at = timing.at(m.get("dilation")).arrival_s(float(m.get("emu_s", 0.0)), int(m.get("sent_ns", recv)),
                                                                recv)
                 clock.begin(t, max(ul_at, fields_ready.pop(t, 0.0)), timing.tpkt)

@@ -45,7 +45,7 @@ LIVE_POLL_S = POLL_S  # lockstep d2d wait: how often an edge re-checks which nee
 
 class _Step:
     __slots__ = ("t", "t0", "obs", "local", "compute", "stage", "deadline", "hidden", "heard", "granted",
-                 "needed", "sources", "granted_ns", "ul_hidden", "intents", "load")
+                 "needed", "sources", "granted_ns", "ul_hidden", "intents", "load", "load_stage", "d2d_at")
 
     def __init__(self, t, t0, obs, local, compute, hidden=None, ul_hidden=None, intents=None):
         self.t, self.t0, self.obs, self.local, self.compute = t, t0, obs, local, compute
@@ -60,6 +60,12 @@ class _Step:
         self.sources: set[int] = set()  # the edges hosting them
         self.granted_ns = 0
         self.load = 0.0  # (time dilation) the worst wall load of the step's stages (StepTiming.wall_load)
+        self.load_stage = ""  # ... and the stage it came from
+        self.d2d_at = 0.0  # (time dilation) the latest emulated arrival of a d2d payload heard this step
+
+    def note_load(self, load: float, stage: str) -> None:
+        if load >= self.load:
+            self.load, self.load_stage = load, stage
 
 
 class EdgeLoop:
@@ -148,7 +154,7 @@ class EdgeLoop:
         self.stats["obs_latency_s"].append((msg["_recv_ns"] - t0) / 1e9)
         obs = msg["obs"]
         if self.timing.emulated:  # the observations left the world at the step's start (emulated 0)
-            self.clock.begin(t, self.timing.arrival_s(0.0, t0, msg["_recv_ns"]), self.timing.tpkt)
+            self.clock.begin(t, self.timing.arrival_s(0.0, t0, msg.get("_bus_ns", msg["_recv_ns"])), self.timing.tpkt)
         c0, cpu0 = time.perf_counter(), time.thread_time()
         try:
             local = core.local_logits(self.controller, obs)
@@ -169,7 +175,7 @@ class EdgeLoop:
                    core.d2d_payload(self.ul_content, hidden, intents), hidden, intents)
         if st.hidden is not None:  # the d2d payload (h_t under paper, intents under intents)
             self._send_d2d(st)
-            st.heard = {src: (ids, h) for src, ids, h in self.inbox.take_all(Kind.D2D, t)}
+            st.heard = {src: (ids, h, at) for src, ids, h, at in self.inbox.take_all(Kind.D2D, t)}
         if not self.has_cloud:
             self._finish(st, local)
             return
@@ -195,11 +201,14 @@ class EdgeLoop:
             return
         pairs = np.unique(dest[other] * obs.n + row[other])  # (edge, row), sorted by edge then row
         edges, rows = pairs // obs.n, pairs % obs.n
+        # (time dilation: the payload's emulated send time and the step's K, so the receiver
+        # charges its transit as wall latency / K like any other leg of the step's path)
+        emu = {"emu_s": self.clock.now, "dilation": self.timing.dilation} if self.timing.emulated else {}
         for e in np.unique(edges).tolist():
             r = rows[edges == e]
             self.node.publish(self.keys.d2d(e), Kind.D2D, t=st.t, edge=self.edge_index,
                               ids=np.ascontiguousarray(obs.agent_ids[r], np.int64),
-                              hidden=np.ascontiguousarray(st.hidden[r], np.float32))
+                              hidden=np.ascontiguousarray(st.hidden[r], np.float32), sent_ns=time.time_ns(), **emu)
             self.stats["d2d_sent"] += 1
 
     def _on_d2d(self, msg: dict, t: int) -> None:
@@ -219,14 +228,17 @@ class EdgeLoop:
             return
         st = self.cur
         where = self.inbox.classify(t)
+        at = self._d2d_arrival(msg) if self.base_timing.emulated else 0.0
         if where == CURRENT and st.stage in ("d2d", "grants"):
-            st.heard[src] = (ids, hidden)
+            st.heard[src] = (ids, hidden, at)
             if st.stage == "d2d" and self._d2d_complete(st):
                 self._send_ul(st)
         elif where == FUTURE:  # before this step's observations: kept for it
-            self.inbox.hold(Kind.D2D, t, (src, ids, hidden))
+            self.inbox.hold(Kind.D2D, t, (src, ids, hidden, at))
         elif self.d2d_unheard[0] == t and src in self.d2d_unheard[1]:
             self.stats["d2d_late"] += 1  # needed, but the UL had gone out without it
+            if self.base_timing.emulated and self.timing.on_time(at, "d2d"):
+                self.stats["dilation_misses"] += 1  # after the wall window, on time emulated: K too small
         # (else: a step that needed nothing from this edge, e.g. none of its agents was granted)
 
     def _d2d_complete(self, st: _Step) -> bool:
@@ -237,12 +249,26 @@ class EdgeLoop:
             missing = {e for e in missing if f"edge/{e}" in alive}
         return not missing
 
+    def _d2d_arrival(self, msg: dict) -> float:
+        """A d2d payload's emulated arrival, at the K of the step it was sent in (it may come
+        before this edge's own observations of that step)."""
+        recv = int(msg.get("_bus_ns", msg["_recv_ns"]))  # (transport ends where the router passed it on)
+        return self.base_timing.at(msg.get("dilation")).arrival_s(float(msg.get("emu_s", 0.0)),
+                                                                  int(msg.get("sent_ns", recv)), recv)
+
     def _arrival(self, msg: dict) -> float:
-        """A message's emulated arrival (time dilation; ``emu_s`` and ``sent_ns`` from its sender)."""
-        recv = msg["_recv_ns"]
+        """A message's emulated arrival (time dilation; ``emu_s`` and ``sent_ns`` from its sender;
+        its transport ends where the router passed it on, services/bus/node.py ``router_ns``)."""
+        recv = int(msg.get("_bus_ns", msg["_recv_ns"]))
         return self.timing.arrival_s(float(msg.get("emu_s", 0.0)), int(msg.get("sent_ns", recv)), recv)
 
     def _send_ul(self, st: _Step) -> None:
+        if self.timing.emulated and st.needed is not None and len(st.needed):
+            # the UL waited for the needed peers' d2d payloads: the clock moves to the last of them
+            heard_at = [st.heard[e][2] for e in st.sources if e in st.heard]
+            if heard_at:
+                self.clock.arrive(max(heard_at))
+            st.note_load(self.timing.wall_load(st.t0, time.time_ns(), self.clock.now, "d2d"), "d2d")
         ul_deadline = self.timing.deadline_ns(st.t0, "ul")
         if self.timing.emulated:
             past = not self.timing.on_time(self.clock.now, "ul")
@@ -257,7 +283,7 @@ class EdgeLoop:
             return
         heard: dict[int, np.ndarray] = {}
         if st.hidden is not None:
-            for ids, hidden in st.heard.values():
+            for ids, hidden, _ in st.heard.values():
                 heard.update(zip(ids.tolist(), hidden))
             if st.needed is not None and len(st.needed):
                 missing = sum(1 for p in st.needed.tolist() if p not in heard)
@@ -276,7 +302,7 @@ class EdgeLoop:
         self.node.publish(self.keys.ulb(self.edge_index), Kind.ULB, t=st.t, edge=self.edge_index, packets=pk,
                           sent_ns=sent, **emu)
         if self.timing.emulated:
-            st.load = max(st.load, self.timing.wall_load(st.t0, sent, self.clock.now, "ul"))
+            st.note_load(self.timing.wall_load(st.t0, sent, self.clock.now, "ul"), "ul")
         self.stats["ul_sent"] += len(pk)
         st.stage = "dl"
         st.deadline = self.timing.deadline_ns(st.t0, "dl")
@@ -292,7 +318,7 @@ class EdgeLoop:
         if kind == Kind.GRANTS and st.stage == "grants":
             if self.timing.emulated:
                 at = self.clock.arrive(self._arrival(msg))
-                st.load = max(st.load, self.timing.wall_load(st.t0, msg["_recv_ns"], at, "ul"))
+                st.note_load(self.timing.wall_load(st.t0, msg["_recv_ns"], at, "ul"), "grants")
             granted = np.isin(st.obs.agent_ids, np.asarray(msg["ul_ids"], np.int64))
             if not granted.any():
                 self._finish(st, st.local)
@@ -314,7 +340,7 @@ class EdgeLoop:
             self.stats["dl_latency_s"].append((recv - int(msg.get("sent_ns", recv))) / 1e9)
             if self.timing.emulated:
                 at = self.clock.arrive(self._arrival(msg))
-                st.load = max(st.load, self.timing.wall_load(st.t0, recv, at, "dl"))
+                st.note_load(self.timing.wall_load(st.t0, recv, at, "dl"), "dl")
                 late = not self.timing.on_time(at, "dl")
             else:
                 late = st.deadline is not None and arrive > st.deadline
@@ -336,7 +362,7 @@ class EdgeLoop:
         st = self.cur
         if self.timing.emulated and not newer:  # the wall deadline passed: so did the emulated one
             self._wall_closed = (st.t, st.stage)
-            st.load = 1.0  # the wall window ran out
+            st.note_load(1.0, f"{st.stage}-closed")  # the wall window ran out
             self.clock.arrive(self.timing.deadline_s({"grants": "ul"}.get(st.stage, st.stage)))
         if st.stage == "d2d" and not newer:  # d2d deadline: the UL goes out, unheard peers as zeros
             self._send_ul(st)
@@ -354,7 +380,8 @@ class EdgeLoop:
         emu = {"emu_s": self.clock.now} if self.timing.emulated else {}
         sent = time.time_ns()
         if self.timing.emulated:
-            emu["wall_load"] = round(max(st.load, self.timing.wall_load(st.t0, sent, self.clock.now, "intent")), 4)
+            st.note_load(self.timing.wall_load(st.t0, sent, self.clock.now, "intent"), "intent")
+            emu["wall_load"], emu["wall_stage"] = round(st.load, 4), st.load_stage
         if ul_late:
             emu["ul_late"] = ul_late
         self.node.publish(self.keys.intent(self.edge_index), Kind.INTENT, t=st.t, edge=self.edge_index,

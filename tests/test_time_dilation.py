@@ -340,7 +340,7 @@ def test_governor_raises_at_once_and_falls_back_slowly_never_below_its_floor():
     assert g.update(3.0) == 40.0  # capped
     assert g.update(float("nan")) == 40.0 and g.raised == 2
     ks = [g.update(0.1) for _ in range(G.CALM_STEPS * 12)]
-    assert ks[G.CALM_STEPS - 2] == 40.0 and ks[G.CALM_STEPS - 1] == 36.0  # CALM_STEPS calm steps: one FALL
+    assert ks[G.CALM_STEPS - 2] == 40.0 and ks[G.CALM_STEPS - 1] == 28.0  # CALM_STEPS calm steps: one FALL
     assert ks == sorted(ks, reverse=True) and ks[-1] == 10.0 and min(ks) == 10.0  # down to the floor, not below
     g2 = G(floor=10.0, cap=40.0)
     for _ in range(G.CALM_STEPS - 1):

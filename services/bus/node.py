@@ -74,6 +74,7 @@ class Node:
             now = time.time_ns()
             msg = self._decode(sample)
             if msg is not None:
+                msg["_bus_ns"] = router_ns(sample, now)
                 _inbox.put((msg["k"], msg, now, str(sample.key_expr)))
 
         self._subs.append(self.session.declare_subscriber(key, on_sample))
@@ -90,6 +91,7 @@ class Node:
             msg = self._decode(sample)
             if msg is None:
                 return
+            msg["_bus_ns"] = router_ns(sample, now)
             try:
                 handler(msg["k"], msg, now)
             except Exception as e:  # never let one message kill the subscriber
@@ -173,3 +175,18 @@ def warm_lazy_imports() -> None:
     a second of import work, charged to its deadlines: step 0 was late in every soak.
     (tests/test_hidden_states.py: an edge's first step imports no module.)"""
     import numpy.ma  # noqa: F401
+
+
+def router_ns(sample, recv_ns: int) -> int:
+    """When the router passed ``sample`` on (its zenoh timestamp, stamped by the router on this
+    host's clock), else ``recv_ns``. Time dilation charges a message's bus transport from its
+    send to this stamp: the wait of the receiving process for a core after it (a shared host's
+    contention, which a robot with its own CPU does not have) is not transport."""
+    ts = sample.timestamp
+    if ts is None:
+        return recv_ns
+    try:
+        stamp = int(ts.get_time_as_ntp64().as_nanos())
+    except Exception:  # (an unreadable stamp: the receive time, as without one)
+        return recv_ns
+    return min(stamp, recv_ns)

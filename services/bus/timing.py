@@ -129,8 +129,8 @@ class DilationGovernor:
     RAISE = 0.7
     TARGET = 0.45
     CALM = 0.3
-    CALM_STEPS = 100
-    FALL = 0.9
+    CALM_STEPS = 50
+    FALL = 0.7
 
     def __init__(self, floor: float, cap: float, step: float = 0.5):
         self.floor, self.cap, self.step = float(floor), max(float(floor), float(cap)), float(step)

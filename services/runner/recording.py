@@ -237,7 +237,8 @@ class BusRecorder:
             t = int(msg["t"]) + 1
             w.state(t, msg["pos"], msg["goals"], int(msg["tnct"]), ns)
             w.events(t, msg["events"], msg["wait"], msg["completed_ids"], msg["actions"], ns)
-            self.rec.write_json("/service/intents", {"t": t, "missing": int(msg["missing_intents"])}, ns)
+            adaptive = {k: msg[k] for k in ("dilation", "wall_load", "wall_stage") if k in msg}  # (adaptive dilation)
+            self.rec.write_json("/service/intents", {"t": t, "missing": int(msg["missing_intents"]), **adaptive}, ns)
         elif msg.get("source") == "channel":
             w.link(int(msg["t"]), msg["grants"], msg["outcomes"], ns)
         elif msg.get("source") == "fault":

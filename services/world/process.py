@@ -62,6 +62,7 @@ class WorldLoop:
             if timing.emulated and cfg.adapts_dilation else None
         self.k_steps: list[float] = []  # the K of every step (adaptive dilation)
         self.loads: list[float] = []  # every step's worst wall load (adaptive dilation)
+        self.load_stages: list[str] = []  # ... and where it came from
         self.grid, self.env = build_world(cfg, lean_cache=True)
         self.parts = edge_partition(cfg.agents, cfg.edge_processes)
         self.intents = _Intents(cfg.agents, timing)
@@ -186,7 +187,7 @@ class WorldLoop:
         env, parts = self.env, self.parts
         got, actions, connected, intent_ns, compute, dl_missed, ul_missed, late = self.intents.close()
         if self.governor is not None:
-            self._adapt(complete)
+            self._adapt(t, complete)
         # The step's inputs are complete when the last intent arrived (not when this thread got
         # round to noticing); at a deadline, when the deadline passed.
         done_ns = max(intent_ns) if complete and intent_ns else time.time_ns()
@@ -202,10 +203,13 @@ class WorldLoop:
         self.overhead_s.append(max(0.0, busy - compute - (2 * self.timing.air_s if connected.any() else 0.0)))
         if missing or dl_missed or ul_missed or late or (self.clock_slips and self.clock_slips[-1]["t"] == t):
             self.miss_steps += 1
-        k_t = {"dilation": self.k_steps[-1], "wall_load": self.loads[-1]} if self.governor is not None else {}
+        k_t = {"dilation": self.k_steps[-1], "wall_load": self.loads[-1], "wall_stage": self.load_stages[-1]} \
+            if self.governor is not None else {}
         rec = StepRecord(info.t, info, env.pos.copy(), env.goals.copy(), env.episode.completed,
                          _LinkView(connected, {"connected": int(connected.sum())}), {"step": busy})
         self.metrics.add(rec)
+        if k_t:
+            self.metrics.series[-1].update(k_t)  # (adaptive dilation: the step's K and its worst wall load)
         self.node.publish(self.keys.metrics, Kind.METRICS, t=t, source="world", tnct=int(env.episode.completed),
                           completed=int(info.completed.sum()), connected=np.flatnonzero(connected).astype(np.int64),
                           pos=env.pos, goals=env.goals, missing_intents=missing, step_s=busy,
@@ -215,17 +219,22 @@ class WorldLoop:
                           first_intent_ms=(min(intent_ns) - t0) / 1e6 if intent_ns else -1.0,
                           last_intent_ms=(max(intent_ns) - t0) / 1e6 if intent_ns else -1.0)
 
-    def _adapt(self, complete: bool) -> None:
+    def _adapt(self, t: int, complete: bool) -> None:
         """The next step's K from this step's worst wall load (the edges' stages and the world's
         intents; a step whose intents did not all come in the wall window, or a dilation miss
-        since the last step, is a full window)."""
+        since the last step, is a full window). Step 0, which every process runs cold, is
+        recorded but does not steer K."""
         intents = self.intents
         load = intents.load
         misses = intents.dilation_misses
+        stage = intents.load_stage
         if not complete or misses > intents.misses_seen:
-            load = max(load, 1.0)
+            load, stage = max(load, 1.0), "intents incomplete" if not complete else "dilation miss"
         intents.misses_seen = misses
         self.loads.append(round(load, 3))
+        self.load_stages.append(stage)
+        if t == 0:
+            return
         self.timing = self.base_timing.at(self.governor.update(load))
         intents.timing = self.timing
 
@@ -310,6 +319,7 @@ class _Intents:
         self.compute = 0.0
         self.dl_missed = self.ul_missed = 0
         self.load = 0.0  # the step's worst wall load (StepTiming.wall_load): the edges' and the intents'
+        self.load_stage = ""  # where it came from ("edge/<k>:<stage>")
 
     def begin(self, t: int, expected: set[int], t0: int = 0) -> None:
         with self.lock:
@@ -330,7 +340,8 @@ class _Intents:
                 self.complete.set()
 
     def _emulated_arrival(self, msg: dict, recv_ns: int) -> float:
-        return self.timing.arrival_s(float(msg.get("emu_s", 0.0)), int(msg.get("sent_ns", recv_ns)), recv_ns)
+        return self.timing.arrival_s(float(msg.get("emu_s", 0.0)), int(msg.get("sent_ns", recv_ns)),
+                                     int(msg.get("_bus_ns", recv_ns)))
 
     def on_message(self, kind: str, msg: dict, recv_ns: int) -> None:
         if kind != Kind.INTENT:
@@ -369,8 +380,11 @@ class _Intents:
         if self.timing.emulated:
             at = self._emulated_arrival(msg, recv_ns)
             self.arrival_s.append(at)
-            self.load = max(self.load, _reported_load(msg.get("wall_load")),
-                            self.timing.wall_load(self.t0, recv_ns, at, "intent"))
+            for load, stage in ((_reported_load(msg.get("wall_load")), msg.get("wall_stage")),
+                                (self.timing.wall_load(self.t0, recv_ns, at, "intent"), "intent-world")):
+                if load > self.load:
+                    self.load, self.load_stage = load, f"edge/{int(msg['edge'])}:{stage}" \
+                        if stage != "intent-world" else f"edge/{int(msg['edge'])}:intent at the world"
         self.compute = max(self.compute, float(msg.get("compute_s", 0.0)))
         self.dl_missed += int(msg.get("dl_late", 0))
         self.ul_missed += int(msg.get("ul_late", 0))
