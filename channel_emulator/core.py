@@ -184,6 +184,15 @@ class ChannelCore:
     def step_record(self) -> tuple[dict, dict]:
         return self._rec_grants, self._rec_out
 
+    def uplink_after_step(self, packets: dict[int, bytes]) -> int:
+        """UL packets of an earlier step that reached the channel only after that step closed (its
+        DLs sent, its counts out): attempts lost to the deadline, in the run's totals only."""
+        s = self._totals["ul"]
+        s["attempted"] += len(packets)
+        s["lost_deadline"] += len(packets)
+        self._bits["ul"] += 8 * sum(len(b) for b in packets.values())
+        return len(packets)
+
     def link_totals(self) -> dict:
         """Per link: the packet counts, the bits put on the air, bits per packet and the FBL loss
         rate, so runs at the same r_ch say what channel each controller faced (a UL that carries

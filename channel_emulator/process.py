@@ -89,7 +89,9 @@ class ChannelLoop:
                 dl, scores = self._cloud(t, t0, delivered, answer)
                 self._downlink(t, want, dl, scores)
         except _Quit:
-            pass
+            if self._prev_t is not None:  # the last step's UL batches that came after its DLs
+                for msg, recv in self.inbox.take_all(Kind.ULB, self._prev_t):
+                    self._ul_after_step(self._prev_t, msg, recv)
         self.stats.update(self.core.link_totals())
         self.stats["work_cpu_s"], self.stats["work_wall_s"] = self.clock.cpu_s, self.clock.wall_s
         self.stats["bad_messages"] = self.node.bad_messages
@@ -115,10 +117,12 @@ class ChannelLoop:
         """A UL batch that came after its step had closed altogether (its DLs were sent): its
         packets never reached the air in time, and its step is a late one. Counted here (that
         step's record has gone out, so they are in the run's totals, not its per-step counts)."""
-        n = len(msg.get("packets") or ())
+        n = self.core.uplink_after_step(self._ul_batch(msg, recv_ns))
         if not n:
             return
         self.stats["ul_after_step"] = self.stats.get("ul_after_step", 0) + n
+        self.stats["exchanges"]["attempted"] += n
+        self.stats["exchanges"]["lost_deadline"] += n
         if t not in self.stats["late_steps"]:
             self.stats["late_steps"].append(t)
             self.stats["ul_late_steps"] += 1

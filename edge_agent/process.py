@@ -103,7 +103,7 @@ class EdgeLoop:
         self._wall_closed: tuple[int, str] | None = None  # (t, stage) of the last step a wall deadline closed
         self.stats = {"steps": 0, "ul_sent": 0, "dl_applied": 0, "dl_late": 0, "dl_missing": 0, "compute_s": [],
                       "dl_latency_s": [], "obs_latency_s": [], "late_messages": 0, "ul_after_deadline": 0,
-                      "handler_cpu_s": 0.0, "handler_wall_s": 0.0, "dilation_misses": 0}
+                      "handler_cpu_s": 0.0, "handler_wall_s": 0.0, "dilation_misses": 0, "grants_missing": 0}
         if self.d2d:
             self.stats.update({"d2d_sent": 0, "d2d_heard": 0, "d2d_needed": 0, "d2d_missing": 0, "d2d_late": 0,
                                "d2d_bad": 0, "d2d_wait_s": []})
@@ -369,8 +369,9 @@ class EdgeLoop:
         elif st.stage == "dl":
             self.stats["dl_missing"] += 1
             self._finish(st, st.local, dl_late=1)
-        else:  # no grants came: nothing to send, act locally
-            self._finish(st, st.local)
+        else:  # no grants came by the UL deadline (they go out every step): act locally, a missed step
+            self.stats["grants_missing"] += 1
+            self._finish(st, st.local, ul_late=1)
 
     def _finish(self, st: _Step, logits: np.ndarray, dl_ok: np.ndarray | None = None, dl_late: int = 0,
                 ul_late: int = 0) -> None:

@@ -415,6 +415,17 @@ def test_adaptive_k_rises_when_the_wall_fan_out_outgrows_its_window(tmp_path, sl
     fixed = run_service(RunConfig(**cfg, time_dilation=1.0), run_dir=tmp_path / "fixed")
     assert fixed["timing"]["dilation_misses"] > 0 and not fixed["timing"]["faithful"], fixed["timing"]
     assert sum(r["connected"] == cfg["agents"] for r in fixed["series"]) <= 2, fixed["series"]
+    # every UL the edges sent is an attempt, however late it came (after the window, or after the
+    # step's DLs had gone out: ul_after_step); an edge-step that sent none is a counted miss
+    # (grants after its UL deadline: grants_missing; past it on the emulated clock: ul_not_sent)
+    ul, b = fixed["packets"]["ul"], fixed["deadline_breakdown"]
+    per_edge = cfg["agents"] // cfg["edge_processes"]
+    assert ul["attempted"] == fixed["packets"]["attempted"], fixed["packets"]
+    # (at most one edge-step short: the last step's UL may reach the channel after it stopped)
+    assert 0 <= cfg["agents"] * cfg["steps"] - ul["attempted"] - per_edge * (b["grants_missing"] + b["ul_not_sent"]) \
+        <= per_edge, (ul, b)
+    assert fixed["deadline_misses"] >= cfg["steps"] - 2, (b, fixed["deadline_misses"])
+    assert ul["lost_deadline"] >= cfg["steps"] * cfg["agents"] // 2, (ul, fixed["deadline_breakdown"])
     ad = run_service(RunConfig(**cfg, time_dilation=1.0, adaptive_dilation=True), run_dir=tmp_path / "adaptive")
     a = ad["timing"]["adaptive"]
     assert a["k_start"] == 1.0 and 2.0 <= a["k_max"] <= 4.0 and a["raised"] >= 1, a
@@ -429,3 +440,56 @@ def badge_line(timing):
 
     timing = dict(timing, faithful=True)  # (the badge's K part, whatever the verdict)
     return badge(timing)
+
+
+def test_transport_ends_at_the_routers_stamp_not_at_the_receivers_wait_for_a_core():
+    """The receiver's wait for a core after the router passed a message on is contention, not
+    transport: an emulated arrival is charged to the router's stamp (services/bus/node.py)."""
+    from services.bus.node import router_ns
+
+    class Stamp:
+        def __init__(self, ns):
+            self.ns = ns
+
+        def get_time_as_ntp64(self):
+            ns = self.ns
+
+            class N:
+                def as_nanos(self):
+                    return ns
+            return N()
+
+    class Sample:
+        def __init__(self, ts):
+            self.timestamp = ts
+
+    assert router_ns(Sample(Stamp(1_000)), 5_000) == 1_000
+    assert router_ns(Sample(Stamp(9_000)), 5_000) == 5_000  # never after the receive itself
+    assert router_ns(Sample(None), 5_000) == 5_000  # unstamped: the receive time
+    tm = StepTiming(tpkt=0.1, dilation=10.0)
+    # sent at 0 (emulated 2 ms), stamped by the router 1 ms later, received 200 ms later
+    assert tm.arrival_s(0.002, 0, router_ns(Sample(Stamp(1_000_000)), 200_000_000)) == pytest.approx(0.0021)
+
+
+def test_a_real_stamp_is_what_the_router_puts_on_a_sample():
+    import threading
+
+    from services.bus.node import router_ns
+    from services.bus.session import client, open_router
+
+    r, ep = open_router()
+    a, b = client(ep), client(ep)
+    got, done = [], threading.Event()
+    sub = b.declare_subscriber("cdc-test/stamp", lambda s: (got.append((router_ns(s, time.time_ns()), time.time_ns())),
+                                                           done.set()))
+    try:
+        time.sleep(0.3)
+        t0 = time.time_ns()
+        a.put("cdc-test/stamp", b"x")
+        assert done.wait(5)
+        stamp, recv = got[0]
+        assert t0 <= stamp <= recv, (t0, stamp, recv)
+    finally:
+        sub.undeclare()
+        for s in (a, b, r):
+            s.close()

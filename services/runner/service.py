@@ -509,6 +509,10 @@ def _merge(summary: dict, finals: dict, cfg: RunConfig, launch: ServiceRun) -> d
                                      # edges that got their grants after the UL deadline and sent no UL
                                      "ul_not_sent": sum(int(f.get("stats", {}).get("ul_after_deadline", 0))
                                                         for k, f in finals.items() if k.startswith("edge/")),
+                                     # edge-steps closed at the UL deadline with no grants message yet
+                                     # (the channel sends one every step): their agents took no part
+                                     "grants_missing": sum(int(f.get("stats", {}).get("grants_missing", 0))
+                                                           for k, f in finals.items() if k.startswith("edge/")),
                                      # UL packets that reached the channel after their step's DLs went out
                                      "ul_after_step": int(ch.get("ul_after_step", 0))}
     miss_steps = set(ch.get("late_steps", [])) | set(world.get("late_steps", []))

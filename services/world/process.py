@@ -77,6 +77,7 @@ class WorldLoop:
         node.announce("world")
         self.metrics = Metrics(cfg, self.grid)
         self.missing_intents = self.miss_steps = 0
+        self.late_steps: list[int] = []
         self.clock_slips: list[dict] = []
         self.step_s: list[float] = []
         self.overhead_s: list[float] = []
@@ -203,6 +204,7 @@ class WorldLoop:
         self.overhead_s.append(max(0.0, busy - compute - (2 * self.timing.air_s if connected.any() else 0.0)))
         if missing or dl_missed or ul_missed or late or (self.clock_slips and self.clock_slips[-1]["t"] == t):
             self.miss_steps += 1
+            self.late_steps.append(t)  # (merged with the channel's late steps: a step counts once)
         k_t = {"dilation": self.k_steps[-1], "wall_load": self.loads[-1], "wall_stage": self.load_stages[-1]} \
             if self.governor is not None else {}
         rec = StepRecord(info.t, info, env.pos.copy(), env.goals.copy(), env.episode.completed,
@@ -243,7 +245,7 @@ class WorldLoop:
         summary = self.metrics.summary(env, wall_s=(time.time_ns() - self.start_ns) / 1e9)
         summary["world"] = {"missing_intents": self.missing_intents, "late_intents": intents.late_total,
                             "intents_on_time": intents.on_time_total, "step_s": self.step_s,
-                            "overhead_s": self.overhead_s, "miss_steps": self.miss_steps, "faults": self.faults,
+                            "overhead_s": self.overhead_s, "miss_steps": self.miss_steps, "late_steps": self.late_steps, "faults": self.faults,
                             "bad_messages": node.bad_messages, "handler_errors": node.handler_errors,
                             "last_error": node.last_error, "stopped": self.quit_requested,
                             "clock_slips": self.clock_slips, "dilation_misses": intents.dilation_misses,
