@@ -215,8 +215,7 @@ class ChannelLoop:
 
     def _arrival(self, msg: dict, recv_ns: int) -> float:
         """A message's emulated arrival (time dilation; ``emu_s`` and ``sent_ns`` from its sender)."""
-        return self.timing.arrival_s(float(msg.get("emu_s", 0.0)), int(msg.get("sent_ns", recv_ns)),
-                                     int(msg.get("_bus_ns", recv_ns)))
+        return self.timing.arrival_of(msg, recv_ns)
 
     def _late_dl_plan(self) -> None:
         """(Time dilation) the last step's DL batch from the cloud, if it came after its wall

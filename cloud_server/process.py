@@ -93,9 +93,7 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
             emu = {}
             if emulated:  # the plan starts when the delivered UL arrives (the goals came at the step's start)
                 compute = cpu
-                recv = int(m.get("_bus_ns", m["_recv_ns"]))  # (transport ends where the router passed it on)
-                ul_at = timing.at(m.get("dilation")).arrival_s(float(m.get("emu_s", 0.0)), int(m.get("sent_ns", recv)),
-                                                               recv)
+                ul_at = timing.at(m.get("dilation")).arrival_of(m, m["_recv_ns"])
                 clock.begin(t, max(ul_at, fields_ready.pop(t, 0.0)), timing.tpkt)
                 for old in [k for k in fields_ready if k < t]:  # steps whose UL never came
                     del fields_ready[old]

@@ -252,15 +252,11 @@ class EdgeLoop:
     def _d2d_arrival(self, msg: dict) -> float:
         """A d2d payload's emulated arrival, at the K of the step it was sent in (it may come
         before this edge's own observations of that step)."""
-        recv = int(msg.get("_bus_ns", msg["_recv_ns"]))  # (transport ends where the router passed it on)
-        return self.base_timing.at(msg.get("dilation")).arrival_s(float(msg.get("emu_s", 0.0)),
-                                                                  int(msg.get("sent_ns", recv)), recv)
+        return self.base_timing.at(msg.get("dilation")).arrival_of(msg, msg["_recv_ns"])
 
     def _arrival(self, msg: dict) -> float:
-        """A message's emulated arrival (time dilation; ``emu_s`` and ``sent_ns`` from its sender;
-        its transport ends where the router passed it on, services/bus/node.py ``router_ns``)."""
-        recv = int(msg.get("_bus_ns", msg["_recv_ns"]))
-        return self.timing.arrival_s(float(msg.get("emu_s", 0.0)), int(msg.get("sent_ns", recv)), recv)
+        """A message's emulated arrival (time dilation, :meth:`StepTiming.arrival_of`)."""
+        return self.timing.arrival_of(msg, msg["_recv_ns"])
 
     def _send_ul(self, st: _Step) -> None:
         if self.timing.emulated and st.needed is not None and len(st.needed):

@@ -246,20 +246,26 @@ BURN = ControllerSpec("burn-pibt", LocalAStar, lambda: BurnPibt, "PIBT burning a
 '''
 
 
-@pytest.fixture
-def burn_controller(tmp_path, monkeypatch):
-    site = tmp_path / "site"
+def install_plugin(tmp_path, monkeypatch, module: str, source: str, entry: str, spec: str):
+    """A controller plugin ``source`` installed as module ``module`` with the entry point ``entry``
+    (-> ``module:spec``) in this test's site dir, visible to this process and to its children."""
+    site = tmp_path / f"site-{module}"
     site.mkdir()
-    (site / "cdc_burn_plugin.py").write_text(BURN_MODULE)
-    info = site / "cdc_burn_plugin-0.1.dist-info"
+    (site / f"{module}.py").write_text(source)
+    info = site / f"{module}-0.1.dist-info"
     info.mkdir()
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: cdc_burn_plugin\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text(f"[{PLUGIN_GROUP}]\nburn-pibt = cdc_burn_plugin:BURN\n")
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {module}\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[{PLUGIN_GROUP}]\n{entry} = {module}:{spec}\n")
     monkeypatch.syspath_prepend(str(site))
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(site), os.environ.get("PYTHONPATH")) if p))
     monkeypatch.setattr(CONTROLLERS, "_entry_points", None)
     monkeypatch.setattr(CONTROLLERS, "_plugins", {})
     return monkeypatch
+
+
+@pytest.fixture
+def burn_controller(tmp_path, monkeypatch):
+    return install_plugin(tmp_path, monkeypatch, "cdc_burn_plugin", BURN_MODULE, "burn-pibt", "BURN")
 
 
 @pytest.fixture
@@ -391,19 +397,8 @@ SLEEP = ControllerSpec("sleep-pibt", SleepAStar, lambda: PibtController, "PIBT o
 
 @pytest.fixture
 def sleep_controller(tmp_path, monkeypatch):
-    site = tmp_path / "site-sleep"
-    site.mkdir()
-    (site / "cdc_sleep_plugin.py").write_text(SLEEP_MODULE)
-    info = site / "cdc_sleep_plugin-0.1.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: cdc_sleep_plugin\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text(f"[{PLUGIN_GROUP}]\nsleep-pibt = cdc_sleep_plugin:SLEEP\n")
-    monkeypatch.syspath_prepend(str(site))
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(site), os.environ.get("PYTHONPATH")) if p))
     monkeypatch.setenv("CDC_TEST_SLEEP_MS", "45")
-    monkeypatch.setattr(CONTROLLERS, "_entry_points", None)
-    monkeypatch.setattr(CONTROLLERS, "_plugins", {})
-    return monkeypatch
+    return install_plugin(tmp_path, monkeypatch, "cdc_sleep_plugin", SLEEP_MODULE, "sleep-pibt", "SLEEP")
 
 
 def test_adaptive_k_rises_when_the_wall_fan_out_outgrows_its_window(tmp_path, sleep_controller):

@@ -105,6 +105,13 @@ class StepTiming:
         received at wall ``recv_ns``: its bus transport charged as wall latency / K."""
         return float(emu_s) + max(0, recv_ns - sent_ns) / 1e9 / self.k
 
+    def arrival_of(self, msg: dict, recv_ns: int) -> float:
+        """:meth:`arrival_s` of a received message: its sender's ``emu_s`` and ``sent_ns``, its
+        transport ending where the router passed it on (``_bus_ns``, services/bus/node.py
+        ``router_ns``; else ``recv_ns``)."""
+        recv = int(msg.get("_bus_ns", recv_ns))
+        return self.arrival_s(float(msg.get("emu_s", 0.0)), int(msg.get("sent_ns", recv)), recv)
+
     def on_time(self, arrival_s: float, which: str) -> bool:
         return arrival_s <= self.deadline_s(which) + 1e-9
 

@@ -342,8 +342,7 @@ class _Intents:
                 self.complete.set()
 
     def _emulated_arrival(self, msg: dict, recv_ns: int) -> float:
-        return self.timing.arrival_s(float(msg.get("emu_s", 0.0)), int(msg.get("sent_ns", recv_ns)),
-                                     int(msg.get("_bus_ns", recv_ns)))
+        return self.timing.arrival_of(msg, recv_ns)
 
     def on_message(self, kind: str, msg: dict, recv_ns: int) -> None:
         if kind != Kind.INTENT:
@@ -383,10 +382,9 @@ class _Intents:
             at = self._emulated_arrival(msg, recv_ns)
             self.arrival_s.append(at)
             for load, stage in ((_reported_load(msg.get("wall_load")), msg.get("wall_stage")),
-                                (self.timing.wall_load(self.t0, recv_ns, at, "intent"), "intent-world")):
+                                (self.timing.wall_load(self.t0, recv_ns, at, "intent"), "intent at the world")):
                 if load > self.load:
-                    self.load, self.load_stage = load, f"edge/{int(msg['edge'])}:{stage}" \
-                        if stage != "intent-world" else f"edge/{int(msg['edge'])}:intent at the world"
+                    self.load, self.load_stage = load, f"edge/{int(msg['edge'])}:{stage}"
         self.compute = max(self.compute, float(msg.get("compute_s", 0.0)))
         self.dl_missed += int(msg.get("dl_late", 0))
         self.ul_missed += int(msg.get("ul_late", 0))
