@@ -13,6 +13,9 @@ final action; weights ``weights/plan-resid.npz``). ``hybrid-plan-noresid``: its 
 planner alone (``hybrid-plan``'s behaviour under its own name). The residual did not beat the
 planner alone (docs/cloud_policy.md, "the learned residual"), so ``hybrid-plan`` ships without it.
 
+``hybrid-plan-scatter``: the ablation of clustered DLs (``plan_on_belief`` step 3b off): every
+candidate ranked by its own disagreement score alone, as ``hybrid-plan`` did before 3b.
+
 ``hybrid-plan-snr`` (the allocation baseline): the channel grants the DL by SNR rank before the
 cloud plans, and the cloud plans for the granted agents only (no score).
 
@@ -52,6 +55,7 @@ class HybridPlan:
     mode = "override"
     dl_peers = False  # a DL carries the receiver's action only
     allocates = True  # the channel grants the DL by this controller's scores
+    cluster = True  # dense regions get their DLs in clusters (plan_on_belief step 3b)
 
     def __init__(self, tau_ms: float | None = None, priority: str = "aging-distance", samples: int = 4, **_):
         """``tau_ms`` comes with every cloud controller; PIBT has no search budget."""
@@ -92,7 +96,8 @@ class HybridPlan:
     def plan(self, view: CloudView) -> np.ndarray:
         t0 = time.perf_counter()
         c_dl = self.c_dl if self.allocates else int(np.count_nonzero(view.answer))
-        res = plan_on_belief(self.core, view, c_dl, self.p_dl(np.asarray(view.positions, np.int64)))
+        res = plan_on_belief(self.core, view, c_dl, self.p_dl(np.asarray(view.positions, np.int64)),
+                             cluster=self.cluster)
         self.last = res
         res = self.refine(view, res)
         self._scores = res.scores
@@ -125,6 +130,13 @@ class HybridPlanSnr(HybridPlan):
 
     name = "hybrid-plan-snr"
     allocates = False
+
+
+class HybridPlanScatter(HybridPlan):
+    """``hybrid-plan`` without clustered DLs (each candidate ranked by its own score alone: step 3b off)."""
+
+    name = "hybrid-plan-scatter"
+    cluster = False
 
 
 class HybridPlanNoResid(HybridPlan):

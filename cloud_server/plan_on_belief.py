@@ -11,6 +11,8 @@ call the same :func:`plan_on_belief`. The step, as it reads::
         obstacle at expected[.]                                                         (2)
     score[i] = p_DL[i] * (1 + risk[i] + |d_i(expected[i]) - d_i(q[i])|)  where q[i] != expected[i]
                0 elsewhere (a DL equal to the intent changes nothing)                   (3)
+    score[i] += lam(density around i) * sum of score[j], j a candidate within
+                CLUSTER_RADIUS of i (Chebyshev)                                         (3b)
     D = the top C_DL candidates by score (the channel's own grant rule)                 (4)
     q = PIBT over D only, everyone else (C \\ D included) at expected[.]                (5)
     mask: drop the DL of i in D when q[i] is a cell another agent's expected move or a
@@ -29,6 +31,16 @@ Why each part:
 (3) ``risk``: the rule-based event estimate, 1 when the agent's intent is in a vertex or swap
     conflict with another agent's expected move (the events the env resolves by blocking), else
     0. ``p_DL``: the cloud's predicted DL success at the believed cell (``PerMap``, link "dl").
+(3b) Where the fleet is dense, a DL to one agent boxed in by agents that do their intents can
+    rarely move it: PIBT can push a neighbour only if the neighbour is planned too. So in dense
+    regions the DLs go to clusters: a candidate's score gains its neighbourhood's scores, by
+    ``lam = clip((rho - DENSITY_LO) / (DENSITY_HI - DENSITY_LO), 0, 1)`` with ``rho`` the known
+    agents per free cell in its (2 CLUSTER_RADIUS + 1)^2 window; where the fleet is sparse
+    (``rho <= DENSITY_LO``) the score is (3) alone. Measured (batch, 128 steps, 2 seeds): without
+    it TNCT *fell* from r_ch 0.5 to 1 on random-32-32-20 at N = 256 (395 -> 291: at r_ch 1 the
+    top C_DL were scattered over the map, and 2,050 of their 7,276 DLs stopped an agent whose
+    intent moved); with it 418 -> 420, and maze-32-32-4 at N = 256, r_ch 1 went 92 -> 180
+    (docs/cloud_policy.md, "Clustered DLs").
 (4) The C_DL DL RBs bind (``radio.dl_budget``): the cloud hands the channel these scores and the
     channel grants the top C_DL (``allocates``); the cloud ranks with the same rule
     (``services.radio.grant.grant``), so D is what the channel will grant.
@@ -50,6 +62,8 @@ from services.mapf.pibt import Pibt
 from services.radio.grant import grant
 
 RISK_WEIGHT = 1.0
+CLUSTER_RADIUS = 2  # (3b): the neighbourhood window is 5 x 5
+DENSITY_LO, DENSITY_HI = 0.15, 0.30  # (3b): agents per free cell where clustering starts / is full
 
 
 @dataclass
@@ -100,10 +114,44 @@ def claim_conflicts(pos: np.ndarray, nxt: np.ndarray, agents: np.ndarray, claims
     return (same > 0) | swap
 
 
+def _window_sums(values: np.ndarray, height: int, width: int, cells: np.ndarray, radius: int) -> np.ndarray:
+    """Sum of ``values`` (one per map cell) over the (2 radius + 1)^2 window around each of ``cells``
+    (clipped at the map's border), by a summed-area table."""
+    sat = np.zeros((height + 1, width + 1))
+    sat[1:, 1:] = values.reshape(height, width).cumsum(0).cumsum(1)
+    r, c = np.divmod(cells, width)
+    r0, r1 = np.clip(r - radius, 0, height), np.clip(r + radius + 1, 0, height)
+    c0, c1 = np.clip(c - radius, 0, width), np.clip(c + radius + 1, 0, width)
+    return sat[r1, c1] - sat[r0, c1] - sat[r1, c0] + sat[r0, c0]
+
+
+def cluster_scores(obstacles: np.ndarray, pos: np.ndarray, known: np.ndarray, agents: np.ndarray,
+                   w: np.ndarray, radius: int = CLUSTER_RADIUS, lo: float = DENSITY_LO,
+                   hi: float = DENSITY_HI) -> np.ndarray:
+    """(3b): ``w`` (N,) with each of ``agents``' positive scores raised by ``lam`` times the scores of
+    the other ``agents`` in its window; ``lam`` from the known agents' density there. A copy."""
+    out = np.asarray(w, np.float64).copy()
+    if not len(agents):
+        return out
+    h, wd = obstacles.shape
+    at = pos[agents]
+    occupied = np.zeros(h * wd)
+    occupied[pos[known]] = 1.0
+    free = _window_sums((~obstacles).ravel().astype(np.float64), h, wd, at, radius)
+    rho = _window_sums(occupied, h, wd, at, radius) / np.maximum(free, 1.0)
+    lam = np.clip((rho - lo) / (hi - lo), 0.0, 1.0)
+    score_at = np.zeros(h * wd)
+    np.add.at(score_at, at, out[agents])
+    others = _window_sums(score_at, h, wd, at, radius) - out[agents]
+    out[agents] = np.where(out[agents] > 0, out[agents] + lam * others, 0.0)
+    return out
+
+
 def plan_on_belief(pibt: Pibt, view: CloudView, c_dl: int, p_dl: np.ndarray,
-                   risk_weight: float = RISK_WEIGHT) -> BeliefPlan:
+                   risk_weight: float = RISK_WEIGHT, cluster: bool = True) -> BeliefPlan:
     """The step of the module doc. ``pibt``: the cloud's PIBT core (its distance rows, priorities
-    and seeded tie-breaks); ``c_dl``: the DL budget C_DL; ``p_dl`` (N,) predicted DL success."""
+    and seeded tie-breaks); ``c_dl``: the DL budget C_DL; ``p_dl`` (N,) predicted DL success;
+    ``cluster`` False: the score is (3) alone (``hybrid-plan-scatter``, the ablation of (3b))."""
     n = len(view.positions)
     pos = np.asarray(view.positions, np.int64)
     goals = np.asarray(view.goals, np.int64)
@@ -132,6 +180,8 @@ def plan_on_belief(pibt: Pibt, view: CloudView, c_dl: int, p_dl: np.ndarray,
     gain = np.abs(pibt.dist[rows[ci], expected[ci]].astype(np.float64) - pibt.dist[rows[ci], q[ci]])
     w = np.zeros(n)
     w[ci] = np.where(disagree[ci], (1.0 + risk_weight * risk[ci] + gain) * np.asarray(p_dl, np.float64)[ci], 0.0)
+    if cluster:  # (3b)
+        w = cluster_scores(pibt.grid.obstacles, pos, known, ci, w)
     # (4) D: the channel's grant rule on these scores, 1 RB per DL
     dset = grant(w, cand, np.ones(n, np.int64), int(c_dl), int(c_dl), positive_only=True).granted
     if not dset.any():

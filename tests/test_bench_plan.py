@@ -38,8 +38,9 @@ def ran(tmp_path_factory):
 def test_report_is_the_stored_episodes(ran):
     data, rep = ran
     tn = _stored_tnct(data / "store")
-    # local-gru once per seed; hybrid-plan at r_ch 0 and 1; four baselines at r_ch 1 (no snr at 0 / 1)
-    assert len(tn) == 2 * (1 + 2 + 4)
+    # local-gru once per seed; hybrid-plan at r_ch 0 and 1; four baselines and the scatter ablation
+    # at r_ch 1 (no snr at 0 / 1)
+    assert len(tn) == 2 * (1 + 2 + 4 + 1)
     rows = {r["rch"]: r for r in rep["grid"]}
     assert set(rows) == {0.0, 1.0}
     local = [tn[("local-gru", None, None, 0.0, s)] for s in (0, 1)]
@@ -55,6 +56,9 @@ def test_report_is_the_stored_episodes(ran):
         other = [tn[(*key, 1.0, s)] for s in (0, 1)]
         assert r1[variant]["per_seed"] == other
         assert r1[f"vs_{variant}"] == paired_diff(hp1, other)
+    scatter = [tn[("hybrid-plan-scatter", None, "binding", 1.0, s)] for s in (0, 1)]
+    assert rep["clustering"] == [{"map": MAP, "agents": 16, "rch": 1.0, "clustered": r1["hybrid-plan"],
+                                  "scatter": r1["hybrid-plan-scatter"], "vs_scatter": paired_diff(hp1, scatter)}]
     # r_ch 0: hybrid-plan is local-gru with a silent link, seed for seed
     assert rows[0.0]["hybrid-plan"]["per_seed"] == local
     assert rep["verdicts"]["hybrid-plan >= local-gru in every cell"]["equal at r_ch 0"].startswith("1/1")

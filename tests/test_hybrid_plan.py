@@ -13,12 +13,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cloud_server.plan_on_belief import claim_conflicts, plan_on_belief
+from cloud_server.plan_on_belief import (CLUSTER_RADIUS, DENSITY_HI, DENSITY_LO, claim_conflicts, cluster_scores,
+                                         plan_on_belief)
 from services.bus import packets
 from services.mapf.controller import CloudView
 from services.mapf.grid import ConfigError, Grid
 from services.mapf.heuristics import DistanceCache
-from services.mapf.maps import random_map
+from services.mapf.maps import empty_map, random_map
 from services.mapf.pibt import Pibt
 from services.radio.config import RadioConfig
 from services.runner.batch import BatchRun, run_batch
@@ -91,6 +92,78 @@ def test_deterministic_for_a_seed_and_within_budget():
         out.append((r.actions.tolist(), r.send.tolist(), r.scores.tolist()))
         assert r.send.sum() <= 3
     assert out[0] == out[1]
+
+
+def _cluster_by_hand(obstacles, pos, known, agents, w, radius, lo, hi):
+    """Step 3b cell by cell: each positive score plus lam x the other agents' scores in its window."""
+    h, wd = obstacles.shape
+    out = w.astype(np.float64).copy()
+    for i in agents:
+        if w[i] <= 0:
+            out[i] = 0.0
+            continue
+        r, c = divmod(int(pos[i]), wd)
+        window = {rr * wd + cc for rr in range(max(0, r - radius), min(h, r + radius + 1))
+                  for cc in range(max(0, c - radius), min(wd, c + radius + 1))}
+        free = sum(not obstacles.ravel()[x] for x in window)
+        rho = sum(1 for j in range(len(pos)) if known[j] and pos[j] in window) / max(free, 1)
+        lam = min(1.0, max(0.0, (rho - lo) / (hi - lo)))
+        out[i] = w[i] + lam * sum(w[j] for j in agents if j != i and pos[j] in window)
+    return out
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 40), h=st.integers(3, 12), wd=st.integers(3, 12),
+       radius=st.integers(1, 3))
+def test_cluster_scores_equal_the_window_sums_by_hand(seed, n, h, wd, radius):
+    grid = random_map(h, wd, 0.2, seed)
+    rng = np.random.default_rng(seed)
+    free = np.flatnonzero(~grid.obstacles.ravel())
+    n = min(n, len(free))
+    pos = rng.choice(free, n, replace=False).astype(np.int64)
+    known = rng.random(n) < 0.9
+    agents = np.flatnonzero(known & (rng.random(n) < 0.7))
+    w = np.where(rng.random(n) < 0.3, 0.0, rng.random(n) * 3)
+    got = cluster_scores(grid.obstacles, pos, known, agents, w, radius, DENSITY_LO, DENSITY_HI)
+    want = _cluster_by_hand(grid.obstacles, pos, known, agents, w, radius, DENSITY_LO, DENSITY_HI)
+    # summed-area tables add in another order than the loop: equal to rounding
+    np.testing.assert_allclose(got[agents], want[agents], rtol=1e-9, atol=1e-9)
+    rest = np.setdiff1d(np.arange(n), agents)
+    assert (got[rest] == w[rest]).all()  # only the given agents' scores change
+
+
+def test_cluster_scores_leave_a_sparse_fleet_alone_and_rank_a_dense_cluster_first():
+    obstacles = np.zeros((16, 16), bool)
+    # sparse: three agents far apart, density 1/25 in every window -> the scores unchanged
+    pos = np.array([0, 8 * 16 + 8, 15 * 16 + 15], np.int64)
+    w = np.array([1.0, 2.0, 0.5])
+    out = cluster_scores(obstacles, pos, np.ones(3, bool), np.arange(3), w)
+    assert out.tolist() == w.tolist()
+    # a 3 x 3 block of disagreeing candidates (density 9/25 > DENSITY_HI in the centre's window) and an
+    # isolated agent with twice their own score: the block's centre gains its 8 neighbours' scores
+    block = [(r * 16 + c) for r in range(2, 5) for c in range(2, 5)]
+    pos = np.array(block + [12 * 16 + 12], np.int64)
+    w = np.array([1.0] * 9 + [2.0])
+    out = cluster_scores(obstacles, pos, np.ones(10, bool), np.arange(10), w)
+    assert CLUSTER_RADIUS == 2
+    assert out[4] == 1.0 + 8.0  # the centre: lam = 1
+    assert out[9] == 2.0  # isolated: lam = 0
+    assert (out[:9] > out[9]).all()  # every block agent's window is dense enough to outrank it
+    # a score of 0 (no disagreement) stays 0 however dense
+    w[4] = 0.0
+    assert cluster_scores(obstacles, pos, np.ones(10, bool), np.arange(10), w)[4] == 0.0
+
+
+def test_clustering_changes_nothing_when_the_budget_grants_every_candidate():
+    grid, rng, pos, goals, n = _world(7, 14)
+    intents = _legal_intents(grid, pos, rng)
+    answer = np.ones(n, bool)
+    view = CloudView(0, pos.copy(), np.zeros(n, np.int64), goals, answer, answer, None, intents)
+    got = []
+    for cluster in (True, False):
+        r = plan_on_belief(Pibt(grid, n, DistanceCache(grid), 3), view, n, np.full(n, 0.9), cluster=cluster)
+        got.append((r.actions.tolist(), r.send.tolist()))
+    assert got[0] == got[1]
 
 
 def test_action_mask_drops_exactly_the_gated_dl():

@@ -357,6 +357,10 @@ def test_governor_raises_at_once_and_falls_back_slowly_never_below_its_floor():
     loads = [0.1, 0.8, 0.3, 1.2, 0.05] * 50
     a, b = G(5.0, 20.0), G(5.0, 20.0)
     assert [a.update(x) for x in loads] == [b.update(x) for x in loads]
+    # step 0's cold-start K: COLD_START x the floor, rounded up to the step, within the cap; it
+    # leaves the governor's own K at the floor
+    assert G(5.0, 20.0).cold_start() == 10.0 and G(5.0, 8.0).cold_start() == 8.0
+    assert G(1.3, 5.0).cold_start() == 3.0 and G(1.3, 5.0).k == 1.3
 
 
 def test_adaptive_dilation_config_and_flags():
@@ -424,6 +428,7 @@ def test_adaptive_k_rises_when_the_wall_fan_out_outgrows_its_window(tmp_path, sl
     ad = run_service(RunConfig(**cfg, time_dilation=1.0, adaptive_dilation=True), run_dir=tmp_path / "adaptive")
     a = ad["timing"]["adaptive"]
     assert a["k_start"] == 1.0 and 2.0 <= a["k_max"] <= 4.0 and a["raised"] >= 1, a
+    assert a["k_cold"] == 2.0 and ad["series"][0]["dilation"] == 2.0, a  # step 0 at the cold-start K
     assert a["steps_above_start"] >= cfg["steps"] - 2 and a["wall_load"]["max"] >= 1.0, a  # rose after step 0
     assert all(r["connected"] == cfg["agents"] for r in ad["series"][2:]), ad["series"]
     assert ad["deadline_misses"] <= 2, (ad["deadline_breakdown"], ad["timing"])

@@ -138,6 +138,7 @@ class DilationGovernor:
     CALM = 0.3
     CALM_STEPS = 50
     FALL = 0.7
+    COLD_START = 2.0  # step 0's K, as a multiple of the floor (every process runs its first step cold)
 
     def __init__(self, floor: float, cap: float, step: float = 0.5):
         self.floor, self.cap, self.step = float(floor), max(float(floor), float(cap)), float(step)
@@ -149,6 +150,12 @@ class DilationGovernor:
         q = k / self.step
         q = math.ceil(q - 1e-9) if up else math.floor(q + 1e-9)
         return min(self.cap, max(self.floor, q * self.step))
+
+    def cold_start(self) -> float:
+        """Step 0's K: :data:`COLD_START` times the floor (within the cap). Its first-step work (the
+        first goals' fields, each key's first message) is not judged against a warm step's wall
+        window; K decides no result, so a wider step 0 costs one step of wall time and nothing else."""
+        return self._round(self.floor * self.COLD_START, up=True)
 
     def update(self, load: float) -> float:
         load = float(load) if load == load else 1.0  # (a NaN load is treated as a full window)

@@ -3,7 +3,7 @@
 The grid (defaults: issue 22's must-reach grid) is maps × N × r_ch × seeds, 128 steps, FBL
 channel. Variants (:data:`services.experiments.plan.VARIANTS`): ``local-gru`` (no cloud, once per
 map × N × seed: the r_ch-0 column of every r_ch), ``hybrid-plan`` (every r_ch),
-``hybrid-plan-snr`` (r_ch 0.25 and 0.5), ``pibt``, ``pibt+local-gru`` (``pibt`` over local-gru
+``hybrid-plan-snr`` (r_ch 0.25 and 0.5), ``hybrid-plan-scatter`` (r_ch 0.5, 0.75 and 1), ``pibt``, ``pibt+local-gru`` (``pibt`` over local-gru
 with intent ULs), ``odrm-astar`` — every cloud variant under ``hybrid-plan``'s radio
 (``dl_budget = "binding"``) — and ``pibt-full-dl`` (``pibt`` under ``dl_budget = "k_o"``, the
 labelled full-DL reference). odrm-astar's cells run last.
@@ -104,6 +104,7 @@ def cmd_bench_plan(args: argparse.Namespace) -> int:
     js = jobs(maps, agents, rch, seeds, args.steps, only)
     if not js:
         raise UsageError("--only / --rch: no episode in this grid (hybrid-plan-snr runs at r_ch 0.25, 0.5 only; "
+                         "hybrid-plan-scatter at 0.5, 0.75, 1 only; "
                          "the cloud baselines at r_ch > 0 only)")
     try:
         for j in js:

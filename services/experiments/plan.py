@@ -10,6 +10,8 @@ seeds, so each claim is tested on per-seed (paired) differences with 95 % t-inte
   ``local = local-gru`` and intent ULs) and ``odrm-astar``: every cloud variant under the radio
   ``hybrid-plan`` ships with (``dl_budget = "binding"``, C_DL = min(K_o, round(0.25 N))), so the
   comparison is at an equal DL budget; the baselines at r_ch > 0 only.
+- ``hybrid-plan-scatter`` (r_ch 0.5, 0.75 and 1 only: below, C_DL = K_o grants every candidate
+  and it equals ``hybrid-plan``): the ablation of clustered DLs (``plan_on_belief`` step 3b).
 - ``pibt-full-dl``: ``pibt`` under ``dl_budget = "k_o"`` (C_DL = K_o, the project's default radio),
   the labelled full-DL reference (not a must-reach baseline).
 
@@ -35,12 +37,15 @@ PLAN_MAPS = ("random-32-32-20", "random-64-64-20", "maze-32-32-4", "den312d", "e
 PLAN_AGENTS = (64, 128, 256)
 PLAN_RCH = (0.0, 0.25, 0.5, 0.75, 1.0)
 SNR_RCH = (0.25, 0.5)  # where the allocation ablation runs
+SCATTER_RCH = (0.5, 0.75, 1.0)  # where the clustering ablation can differ (C_DL < K_o)
+ABLATION_RCH = {"hybrid-plan-snr": SNR_RCH, "hybrid-plan-scatter": SCATTER_RCH}
 BINDING = {"dl_budget": "binding"}  # hybrid-plan's shipped radio: every cloud variant runs under it
 # variant -> its run-config fields (beside map, agents, seed, rch, steps)
 VARIANTS = {
     "local-gru": {"controller": "local-gru"},
     "hybrid-plan": {"controller": "hybrid-plan", "ul_content": "intents", "radio": BINDING},
     "hybrid-plan-snr": {"controller": "hybrid-plan-snr", "ul_content": "intents", "radio": BINDING},
+    "hybrid-plan-scatter": {"controller": "hybrid-plan-scatter", "ul_content": "intents", "radio": BINDING},
     "pibt": {"controller": "pibt", "radio": BINDING},
     "pibt+local-gru": {"controller": "pibt", "local": "local-gru", "ul_content": "intents", "radio": BINDING},
     "odrm-astar": {"controller": "odrm-astar", "radio": BINDING},
@@ -74,8 +79,8 @@ def jobs(maps, agents, rchs, seeds, steps: int, only=None, odrm: dict | None = N
                     rs = [0.0]
                 elif v == "hybrid-plan":
                     rs = list(rchs)
-                elif v == "hybrid-plan-snr":
-                    rs = [r for r in rchs if r in SNR_RCH]
+                elif v in ABLATION_RCH:
+                    rs = [r for r in rchs if r in ABLATION_RCH[v]]
                 else:
                     rs = [r for r in rchs if r > 0]
                 for r in rs:
@@ -217,7 +222,7 @@ def _rows(t: _Table, m, n, rchs, seeds) -> list[dict]:
         if t.complete("hybrid-plan", m, n, r):
             row["hybrid-plan"] = _stats([hp[s] for s in seeds])
             row["vs_local-gru"] = _paired(hp, local, seeds)
-        for v in (*BASELINES, "pibt-full-dl", "hybrid-plan-snr"):
+        for v in (*BASELINES, "pibt-full-dl", *ABLATION_RCH):
             if t.complete(v, m, n, r):
                 vv = t.tn(v, m, n, r)
                 row[v] = _stats([vv[s] for s in seeds])
@@ -275,7 +280,8 @@ def report(js: list[dict], results: dict, maps, agents, rchs, seeds) -> dict:
     out = {"steps": js[0]["cell"]["steps"] if js else None, "channel": "fbl", "seeds": seeds,
            "radio": {"cloud variants": BINDING, "pibt-full-dl": VARIANTS["pibt-full-dl"]["radio"]},
            "odrm": _odrm_budget(js),
-           "grid": [], "lines": [], "allocator": [], "timing": {}, "verdicts": {}, "missing": t.missing()}
+           "grid": [], "lines": [], "allocator": [], "clustering": [], "timing": {}, "verdicts": {},
+           "missing": t.missing()}
     for m in maps:
         for n in agents:
             rows = _rows(t, m, n, rchs, seeds)
@@ -287,6 +293,10 @@ def report(js: list[dict], results: dict, maps, agents, rchs, seeds) -> dict:
                 if "vs_hybrid-plan-snr" in r:
                     out["allocator"].append({"map": m, "agents": n, "rch": r["rch"], "score": r["hybrid-plan"],
                                              "snr": r["hybrid-plan-snr"], "vs_snr": r["vs_hybrid-plan-snr"]})
+                if "vs_hybrid-plan-scatter" in r:
+                    out["clustering"].append({"map": m, "agents": n, "rch": r["rch"], "clustered": r["hybrid-plan"],
+                                              "scatter": r["hybrid-plan-scatter"],
+                                              "vs_scatter": r["vs_hybrid-plan-scatter"]})
             if 1.0 in rchs and n == 256:
                 d = [x for x in t.by.get(("hybrid-plan", m, 256, 1.0), {}).values() if "cloud_ms_p50" in x]
                 if d:
@@ -350,6 +360,13 @@ def _verdicts(out, t: _Table, maps, agents, rchs, seeds) -> dict:
         "score >= snr": f"{sum(holds(a['vs_snr']) for a in al)}/{len(al)}",
         "mean difference above 0": f"{sum(a['vs_snr']['mean'] > 0 for a in al)}/{len(al)}",
         "missing": al_want - len(al)}
+    cl = out["clustering"]
+    cl_want = len([c for c in cells if c[2] in SCATTER_RCH])
+    v["clustered DLs vs scattered (hybrid-plan vs hybrid-plan-scatter) at r_ch 0.5 / 0.75 / 1 (paired)"] = {
+        "clustered significantly above": f"{sum(holds(a['vs_scatter'], strict=True) for a in cl)}/{len(cl)} cells run",
+        "clustered >= scatter": f"{sum(holds(a['vs_scatter']) for a in cl)}/{len(cl)}",
+        "mean difference above 0": f"{sum(a['vs_scatter']['mean'] > 0 for a in cl)}/{len(cl)}",
+        "missing": cl_want - len(cl)}
     tm = out["timing"]
     if 256 in agents and 1.0 in rchs:
         worst = max((x["cloud_ms_p50"] for x in tm.values()), default=None)
@@ -402,6 +419,11 @@ def tables(out: dict) -> str:
               "| map | N | r_ch | score | snr | score − snr |", "|---|---|---|---|---|---|"]
         L += [f"| {a['map']} | {a['agents']} | {a['rch']:g} | {_fmt(a['score'])} | {_fmt(a['snr'])} | "
               f"{_fmt_p(a['vs_snr'])} |" for a in out["allocator"]]
+    if out.get("clustering"):
+        L += ["", "Clustered DLs (hybrid-plan) vs scattered (hybrid-plan-scatter, step 3b off), same binding budget",
+              "| map | N | r_ch | clustered | scatter | clustered − scatter |", "|---|---|---|---|---|---|"]
+        L += [f"| {a['map']} | {a['agents']} | {a['rch']:g} | {_fmt(a['clustered'])} | {_fmt(a['scatter'])} | "
+              f"{_fmt_p(a['vs_scatter'])} |" for a in out["clustering"]]
     if out["timing"]:
         L += ["", "hybrid-plan cloud compute per step (plan_ms, median over episodes of the per-episode p50 / p99), "
               "N = 256, r_ch = 1", "| map | p50 ms | p99 ms | episodes |", "|---|---|---|---|"]

@@ -167,6 +167,12 @@ def _hybrid_plan_snr() -> type:
     return HybridPlanSnr
 
 
+def _hybrid_plan_scatter() -> type:
+    from cloud_server.hybrid_plan import HybridPlanScatter
+
+    return HybridPlanScatter
+
+
 def _hybrid_plan_resid() -> type:
     from cloud_server.hybrid_plan import HybridPlanResid
 
@@ -228,6 +234,9 @@ _ALL = [
     ControllerSpec("hybrid-plan-snr", LocalGru, _hybrid_plan_snr,
                    "hybrid-plan with the DL granted by SNR rank instead of the disagreement score",
                    **_plan_defaults(allocates=False)),
+    ControllerSpec("hybrid-plan-scatter", LocalGru, _hybrid_plan_scatter,
+                   "ablation of hybrid-plan's clustered DLs: every candidate ranked by its own disagreement alone",
+                   **_plan_defaults()),
     ControllerSpec("hybrid-plan-resid", LocalGru, _hybrid_plan_resid,
                    "hybrid-plan with a learned residual on top of the plan (may keep, change or drop each planned "
                    "DL action; the action mask still applies)",

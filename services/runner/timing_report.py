@@ -93,12 +93,14 @@ def adaptive_stats(dilation: dict | None) -> dict | None:
     """K over an adaptive-dilation run (the world's ``dilation`` record), None for a fixed K."""
     if not dilation or not dilation.get("k_steps"):
         return None
-    ks, loads = sorted(dilation["k_steps"]), sorted(dilation.get("loads") or [0.0])
     steps = dilation["k_steps"]
-    return {"k_start": steps[0], "k_median": ks[len(ks) // 2], "k_max": ks[-1], "k_final": steps[-1],
+    # step 0 ran at the governor's cold-start K: its own figure, outside the median and maximum
+    ks, loads = sorted(steps[1:] or steps), sorted(dilation.get("loads") or [0.0])
+    start = dilation.get("floor", steps[0])
+    return {"k_start": start, "k_cold": steps[0], "k_median": ks[len(ks) // 2], "k_max": ks[-1], "k_final": steps[-1],
             "floor": dilation.get("floor"), "cap": dilation.get("cap"), "raised": int(dilation.get("raised", 0)),
             "lowered": int(dilation.get("lowered", 0)),
-            "steps_above_start": sum(1 for k in steps if k > steps[0]),
+            "steps_above_start": sum(1 for k in steps[1:] if k > start),
             "mean_k": round(sum(steps) / len(steps), 3),
             "wall_load": {"p50": loads[len(loads) // 2], "p90": loads[int(0.9 * (len(loads) - 1))], "max": loads[-1]}}
 

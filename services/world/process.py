@@ -60,12 +60,14 @@ class WorldLoop:
         self.base_timing = timing
         self.governor = DilationGovernor(timing.k, min(MAX_DILATION, ADAPT_CAP * timing.k)) \
             if timing.emulated and cfg.adapts_dilation else None
+        if self.governor is not None:
+            self.timing = timing.at(self.governor.cold_start())  # step 0 (see DilationGovernor.cold_start)
         self.k_steps: list[float] = []  # the K of every step (adaptive dilation)
         self.loads: list[float] = []  # every step's worst wall load (adaptive dilation)
         self.load_stages: list[str] = []  # ... and where it came from
         self.grid, self.env = build_world(cfg, lean_cache=True)
         self.parts = edge_partition(cfg.agents, cfg.edge_processes)
-        self.intents = _Intents(cfg.agents, timing)
+        self.intents = _Intents(cfg.agents, self.timing)
         node.subscribe_callback(self.keys.intent_all, self.intents.on_message)
         node.subscribe(self.keys.control)
         node.watch_alive()
@@ -224,8 +226,8 @@ class WorldLoop:
     def _adapt(self, t: int, complete: bool) -> None:
         """The next step's K from this step's worst wall load (the edges' stages and the world's
         intents; a step whose intents did not all come in the wall window, or a dilation miss
-        since the last step, is a full window). Step 0, which every process runs cold, is
-        recorded but does not steer K."""
+        since the last step, is a full window). Step 0, which every process runs cold (at the
+        governor's ``cold_start`` K), is recorded but does not steer K."""
         intents = self.intents
         load = intents.load
         misses = intents.dilation_misses
@@ -235,9 +237,8 @@ class WorldLoop:
         intents.misses_seen = misses
         self.loads.append(round(load, 3))
         self.load_stages.append(stage)
-        if t == 0:
-            return
-        self.timing = self.base_timing.at(self.governor.update(load))
+        k = self.governor.k if t == 0 else self.governor.update(load)  # (step 0 back to the floor)
+        self.timing = self.base_timing.at(k)
         intents.timing = self.timing
 
     def _finish(self) -> dict:
