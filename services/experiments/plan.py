@@ -307,6 +307,15 @@ def report(js: list[dict], results: dict, maps, agents, rchs, seeds) -> dict:
     return out
 
 
+def _ablation(pairs: list[dict], key: str, ours: str, other: str, want: int) -> dict:
+    """An ablation's paired counts over the cells run: ``ours`` significantly above ``other``, at least
+    equal, ahead in mean; ``want`` cells were asked for."""
+    return {f"{ours} significantly above": f"{sum(holds(a[key], strict=True) for a in pairs)}/{len(pairs)} cells run",
+            f"{ours} >= {other}": f"{sum(holds(a[key]) for a in pairs)}/{len(pairs)}",
+            "mean difference above 0": f"{sum(a[key]['mean'] > 0 for a in pairs)}/{len(pairs)}",
+            "missing": want - len(pairs)}
+
+
 def _verdicts(out, t: _Table, maps, agents, rchs, seeds) -> dict:
     v = {}
     grid = {(r["map"], r["agents"], r["rch"]): r for r in out["grid"]}
@@ -353,20 +362,11 @@ def _verdicts(out, t: _Table, maps, agents, rchs, seeds) -> dict:
     v["diminishing returns (gain 0 -> 0.5 >= gain 0.5 -> 1) in >= 80 % of map x N lines (12 of 15)"] = {
         "diminishing": f"{dim}/{len(lines)} lines run", "needed": f"{need_dim} of {n_lines}", "missing": miss,
         "verdict": _verdict(dim, n_lines, need_dim, miss, "lines")}
-    al = out["allocator"]
     al_want = len([c for c in cells if c[2] in SNR_RCH])
-    v["score DL vs SNR DL at r_ch 0.25 / 0.5 (paired)"] = {
-        "score significantly above": f"{sum(holds(a['vs_snr'], strict=True) for a in al)}/{len(al)} cells run",
-        "score >= snr": f"{sum(holds(a['vs_snr']) for a in al)}/{len(al)}",
-        "mean difference above 0": f"{sum(a['vs_snr']['mean'] > 0 for a in al)}/{len(al)}",
-        "missing": al_want - len(al)}
-    cl = out["clustering"]
+    v["score DL vs SNR DL at r_ch 0.25 / 0.5 (paired)"] = _ablation(out["allocator"], "vs_snr", "score", "snr", al_want)
     cl_want = len([c for c in cells if c[2] in SCATTER_RCH])
-    v["clustered DLs vs scattered (hybrid-plan vs hybrid-plan-scatter) at r_ch 0.5 / 0.75 / 1 (paired)"] = {
-        "clustered significantly above": f"{sum(holds(a['vs_scatter'], strict=True) for a in cl)}/{len(cl)} cells run",
-        "clustered >= scatter": f"{sum(holds(a['vs_scatter']) for a in cl)}/{len(cl)}",
-        "mean difference above 0": f"{sum(a['vs_scatter']['mean'] > 0 for a in cl)}/{len(cl)}",
-        "missing": cl_want - len(cl)}
+    v["clustered DLs vs scattered (hybrid-plan vs hybrid-plan-scatter) at r_ch 0.5 / 0.75 / 1 (paired)"] = _ablation(
+        out["clustering"], "vs_scatter", "clustered", "scatter", cl_want)
     tm = out["timing"]
     if 256 in agents and 1.0 in rchs:
         worst = max((x["cloud_ms_p50"] for x in tm.values()), default=None)
