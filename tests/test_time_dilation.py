@@ -424,7 +424,11 @@ def test_adaptive_k_rises_when_the_wall_fan_out_outgrows_its_window(tmp_path, sl
     assert 0 <= cfg["agents"] * cfg["steps"] - ul["attempted"] - per_edge * (b["grants_missing"] + b["ul_not_sent"]) \
         <= per_edge, (ul, b)
     assert fixed["deadline_misses"] >= cfg["steps"] - 2, (b, fixed["deadline_misses"])
-    assert ul["lost_deadline"] >= cfg["steps"] * cfg["agents"] // 2, (ul, fixed["deadline_breakdown"])
+    # the exchange is lost on most edge-steps: its ULs late, or never sent (how the two split depends
+    # on when each edge's grants came, i.e. on the host's scheduling)
+    assert ul["lost_deadline"] + per_edge * (b["grants_missing"] + b["ul_not_sent"]) \
+        >= cfg["steps"] * cfg["agents"] // 2, (ul, b)
+    assert ul["delivered"] <= 2 * cfg["agents"], ul
     ad = run_service(RunConfig(**cfg, time_dilation=1.0, adaptive_dilation=True), run_dir=tmp_path / "adaptive")
     a = ad["timing"]["adaptive"]
     assert a["k_start"] == 1.0 and 2.0 <= a["k_max"] <= 4.0 and a["raised"] >= 1, a
