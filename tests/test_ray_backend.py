@@ -182,7 +182,10 @@ def test_a_killed_sweep_resumes_without_rerunning_finished_cells(head, tmp_path)
             if st == "completed":
                 assert after[eid] == (st, fin, n), "a completed cell ran again"
         assert agg["resumed"] == 1, agg  # the killed long cell; the cell never started was still queued
-        assert sorted(st for st, _, _ in before.values()) == ["completed", "completed", "queued", "running"]
+        # the killed long cell reads running, or failed where its Ray worker recorded its own death before
+        # the snapshot (a race with the kill); either way the resume ran it again (resumed == 1)
+        killed = sorted(st for st, _, _ in before.values())
+        assert killed in (["completed", "completed", "queued", "running"], ["completed", "completed", "failed", "queued"])
         notes = [t["note"] for t in store.transitions_of(long_id)]
         assert "sweep resumed" in notes
         assert sorted(s for s, _, _ in after.values()) == ["completed", "completed", "completed", "stopped"]
