@@ -39,6 +39,14 @@ PLAN_RCH = (0.0, 0.25, 0.5, 0.75, 1.0)
 SNR_RCH = (0.25, 0.5)  # where the allocation ablation runs
 SCATTER_RCH = (0.5, 0.75, 1.0)  # where the clustering ablation can differ (C_DL < K_o)
 ABLATION_RCH = {"hybrid-plan-snr": SNR_RCH, "hybrid-plan-scatter": SCATTER_RCH}
+# each ablation's report: (variant, report key, hybrid-plan's name there, the ablation's, verdict line, table title)
+ABLATIONS = (
+    ("hybrid-plan-snr", "allocator", "score", "snr", "score DL vs SNR DL at r_ch 0.25 / 0.5 (paired)",
+     "DL allocation: score (hybrid-plan) vs SNR rank (hybrid-plan-snr), same binding budget"),
+    ("hybrid-plan-scatter", "clustering", "clustered", "scatter",
+     "clustered DLs vs scattered (hybrid-plan vs hybrid-plan-scatter) at r_ch 0.5 / 0.75 / 1 (paired)",
+     "Clustered DLs (hybrid-plan) vs scattered (hybrid-plan-scatter, step 3b off), same binding budget"),
+)
 BINDING = {"dl_budget": "binding"}  # hybrid-plan's shipped radio: every cloud variant runs under it
 # variant -> its run-config fields (beside map, agents, seed, rch, steps)
 VARIANTS = {
@@ -290,13 +298,10 @@ def report(js: list[dict], results: dict, maps, agents, rchs, seeds) -> dict:
             if ln:
                 out["lines"].append({"map": m, "agents": n, **ln})
             for r in rows:
-                if "vs_hybrid-plan-snr" in r:
-                    out["allocator"].append({"map": m, "agents": n, "rch": r["rch"], "score": r["hybrid-plan"],
-                                             "snr": r["hybrid-plan-snr"], "vs_snr": r["vs_hybrid-plan-snr"]})
-                if "vs_hybrid-plan-scatter" in r:
-                    out["clustering"].append({"map": m, "agents": n, "rch": r["rch"], "clustered": r["hybrid-plan"],
-                                              "scatter": r["hybrid-plan-scatter"],
-                                              "vs_scatter": r["vs_hybrid-plan-scatter"]})
+                for v, key, ours, other, _, _ in ABLATIONS:
+                    if f"vs_{v}" in r:
+                        out[key].append({"map": m, "agents": n, "rch": r["rch"], ours: r["hybrid-plan"],
+                                         other: r[v], f"vs_{other}": r[f"vs_{v}"]})
             if 1.0 in rchs and n == 256:
                 d = [x for x in t.by.get(("hybrid-plan", m, 256, 1.0), {}).values() if "cloud_ms_p50" in x]
                 if d:
@@ -362,11 +367,8 @@ def _verdicts(out, t: _Table, maps, agents, rchs, seeds) -> dict:
     v["diminishing returns (gain 0 -> 0.5 >= gain 0.5 -> 1) in >= 80 % of map x N lines (12 of 15)"] = {
         "diminishing": f"{dim}/{len(lines)} lines run", "needed": f"{need_dim} of {n_lines}", "missing": miss,
         "verdict": _verdict(dim, n_lines, need_dim, miss, "lines")}
-    al_want = len([c for c in cells if c[2] in SNR_RCH])
-    v["score DL vs SNR DL at r_ch 0.25 / 0.5 (paired)"] = _ablation(out["allocator"], "vs_snr", "score", "snr", al_want)
-    cl_want = len([c for c in cells if c[2] in SCATTER_RCH])
-    v["clustered DLs vs scattered (hybrid-plan vs hybrid-plan-scatter) at r_ch 0.5 / 0.75 / 1 (paired)"] = _ablation(
-        out["clustering"], "vs_scatter", "clustered", "scatter", cl_want)
+    for var, key, ours, other, line, _ in ABLATIONS:
+        v[line] = _ablation(out[key], f"vs_{other}", ours, other, len([c for c in cells if c[2] in ABLATION_RCH[var]]))
     tm = out["timing"]
     if 256 in agents and 1.0 in rchs:
         worst = max((x["cloud_ms_p50"] for x in tm.values()), default=None)
@@ -414,16 +416,11 @@ def tables(out: dict) -> str:
         L += [f"| {x['map']} | {x['agents']} | {' / '.join(f'{m:.1f}' for m in x['means'])} | "
               f"{x['gain_first_half']:+.1f} | {x['gain_second_half']:+.1f} | {'yes' if x['rises'] else 'no'} | "
               f"{'yes' if x['diminishing'] else 'no'} |" for x in out["lines"]]
-    if out["allocator"]:
-        L += ["", "DL allocation: score (hybrid-plan) vs SNR rank (hybrid-plan-snr), same binding budget",
-              "| map | N | r_ch | score | snr | score − snr |", "|---|---|---|---|---|---|"]
-        L += [f"| {a['map']} | {a['agents']} | {a['rch']:g} | {_fmt(a['score'])} | {_fmt(a['snr'])} | "
-              f"{_fmt_p(a['vs_snr'])} |" for a in out["allocator"]]
-    if out.get("clustering"):
-        L += ["", "Clustered DLs (hybrid-plan) vs scattered (hybrid-plan-scatter, step 3b off), same binding budget",
-              "| map | N | r_ch | clustered | scatter | clustered − scatter |", "|---|---|---|---|---|---|"]
-        L += [f"| {a['map']} | {a['agents']} | {a['rch']:g} | {_fmt(a['clustered'])} | {_fmt(a['scatter'])} | "
-              f"{_fmt_p(a['vs_scatter'])} |" for a in out["clustering"]]
+    for _, key, ours, other, _, title in ABLATIONS:
+        if out.get(key):
+            L += ["", title, f"| map | N | r_ch | {ours} | {other} | {ours} − {other} |", "|---|---|---|---|---|---|"]
+            L += [f"| {a['map']} | {a['agents']} | {a['rch']:g} | {_fmt(a[ours])} | {_fmt(a[other])} | "
+                  f"{_fmt_p(a[f'vs_{other}'])} |" for a in out[key]]
     if out["timing"]:
         L += ["", "hybrid-plan cloud compute per step (plan_ms, median over episodes of the per-episode p50 / p99), "
               "N = 256, r_ch = 1", "| map | p50 ms | p99 ms | episodes |", "|---|---|---|---|"]

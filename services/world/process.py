@@ -246,7 +246,8 @@ class WorldLoop:
         summary = self.metrics.summary(env, wall_s=(time.time_ns() - self.start_ns) / 1e9)
         summary["world"] = {"missing_intents": self.missing_intents, "late_intents": intents.late_total,
                             "intents_on_time": intents.on_time_total, "step_s": self.step_s,
-                            "overhead_s": self.overhead_s, "miss_steps": self.miss_steps, "late_steps": self.late_steps, "faults": self.faults,
+                            "overhead_s": self.overhead_s, "miss_steps": self.miss_steps, "late_steps": self.late_steps,
+                            "faults": self.faults,
                             "bad_messages": node.bad_messages, "handler_errors": node.handler_errors,
                             "last_error": node.last_error, "stopped": self.quit_requested,
                             "clock_slips": self.clock_slips, "dilation_misses": intents.dilation_misses,
