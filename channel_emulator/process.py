@@ -31,8 +31,11 @@ def _idle(node: Node) -> dict:
             return {"steps": 0, "bad_messages": node.bad_messages}
 
 
-# The channel's late counters, reported per step beside its packet counts (``late``).
-LATE_COUNTERS = ("ul_late_steps", "cloud_late_steps", "grants_late_steps", "dilation_misses", "ul_in_grace")
+# The channel's late counters, reported per step beside its packet counts (``late``). ``ul_after_step``
+# counts UL packets that came after their step's record had gone out: each is an exchange attempted and
+# lost to the deadline that the step's own counts could not hold, so the launcher adds them to its totals.
+LATE_COUNTERS = ("ul_late_steps", "cloud_late_steps", "grants_late_steps", "dilation_misses", "ul_in_grace",
+                 "ul_after_step")
 # (Time dilation) how much of the cloud's wall window the UL collection may take when a UL batch
 # is still missing at the UL's wall deadline: see Channel._uplink.
 UL_GRACE_SHARE = 0.5
@@ -76,7 +79,7 @@ class ChannelLoop:
         self._ul_late = False  # whether the step's ULs included a late one (counted in ul_late_steps)
         self.clock = EmuClock()  # the step's emulated clock (time dilation) and the channel's work's CPU / wall
         self._prev_t: int | None = None
-        self.stats = {"dilation_misses": 0, "ul_in_grace": 0, "steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0,
+        self.stats = {"dilation_misses": 0, "ul_in_grace": 0, "ul_after_step": 0, "steps": 0, "ul_latency_s": [], "cloud_latency_s": [], "ul_late_steps": 0,
                       "cloud_late_steps": 0, "grants_late_steps": 0, "late_steps": [],
                       "exchanges": {"attempted": 0, "delivered": 0, "lost_fbl": 0, "lost_deadline": 0}}
         self._reported = dict.fromkeys(LATE_COUNTERS, 0)  # the late counters as of the last step's metrics
@@ -120,7 +123,7 @@ class ChannelLoop:
         n = self.core.uplink_after_step(self._ul_batch(msg, recv_ns))
         if not n:
             return
-        self.stats["ul_after_step"] = self.stats.get("ul_after_step", 0) + n
+        self.stats["ul_after_step"] += n
         self.stats["exchanges"]["attempted"] += n
         self.stats["exchanges"]["lost_deadline"] += n
         if t not in self.stats["late_steps"]:

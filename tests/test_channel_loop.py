@@ -105,14 +105,22 @@ def test_late_counts_travel_per_step_and_stand_without_the_final_report():
         delivered, answer = loop._uplink(t, t0, want)
         dl, scores = loop._cloud(t, t0, delivered, answer)
         loop._downlink(t, want, dl, scores)
+        if step == 0:  # edge 0's UL batch of step 0 after its DLs went out: 2 attempts lost to the deadline
+            loop._ul_after_step(0, {"edge": 0, "packets": {0: b"\x01", 1: b"\x02"}, "sent_ns": now}, time.time_ns())
+    assert loop.stats["ul_after_step"] == 2 and loop.stats["exchanges"]["lost_deadline"] >= 2
     steps = [f for k, f in node.sent if k == Kind.METRICS]
     assert [m["late"]["late_step"] for m in steps] == [True, False]
     assert steps[0]["late"]["grants_late_steps"] == 1 and steps[1]["late"]["grants_late_steps"] == 0
+    assert [m["late"]["ul_after_step"] for m in steps] == [0, 2]  # with the next step's metrics
     for k in LATE_COUNTERS:
         assert sum(m["late"][k] for m in steps) == loop.stats[k], k
     # The launcher's side: the per-step messages drained, no final report among them
     items = deque(("metrics", {"source": "channel", **m}, 0, "m") for m in steps)
-    launch = SimpleNamespace(metrics=None, node=SimpleNamespace(get=lambda timeout: items.popleft() if items else None))
+    fed: dict = {}  # what the Prometheus counters were fed (services.runner.prometheus.RunMetrics)
+    metrics = SimpleNamespace(on_channel_counts=lambda c: [fed.__setitem__(k, fed.get(k, 0) + v) for k, v in c.items()],
+                              on_world_step=lambda msg: None, queues=lambda inbox, pending: None)
+    launch = SimpleNamespace(metrics=metrics, node=SimpleNamespace(get=lambda timeout: items.popleft() if items else None,
+                                                                   inbox=SimpleNamespace(qsize=lambda: 0)))
     finals: dict = {}
     _drain(launch, finals, None, None, None, 0.0)
     got = channel_stats_from_steps(finals)
@@ -120,6 +128,7 @@ def test_late_counts_travel_per_step_and_stand_without_the_final_report():
     assert {k: got[k] for k in LATE_COUNTERS} == {k: loop.stats[k] for k in LATE_COUNTERS}
     assert got["late_steps"] == sorted(set(loop.stats["late_steps"])) == [0]
     assert {k: got["exchanges"][k] for k in loop.stats["exchanges"]} == loop.stats["exchanges"]  # the packet counts
+    assert {k: fed[k] for k in loop.stats["exchanges"]} == loop.stats["exchanges"]  # and the live counters
 
 
 class TimedNode(FakeChannelNode):

@@ -228,3 +228,28 @@ def test_metrics_port_in_use_is_a_one_line_error(tmp_path):
     finally:
         m.close()
     assert not (tmp_path / "metrics.json").exists()
+
+
+def test_the_final_counters_equal_the_summary_when_ul_packets_came_after_their_step(tmp_path):
+    """UL packets that reach the channel after their step's counts went out (the last step's, at
+    quit, are in its final report only) are attempts lost to the deadline: the run's finished
+    counters equal the summary's packets whatever the per-step counts missed (the CI failure:
+    attempted 1,128 scraped against 1,147 in the summary)."""
+    from services.runner.prometheus import RunMetrics
+
+    class Launch:
+        run_id, run_dir, procs = "r2", tmp_path, {}
+
+    m = RunMetrics(Launch(), 0)
+    try:
+        m.on_channel_counts({"attempted": 10, "delivered": 7, "lost_fbl": 2, "lost_deadline": 1})
+        m.on_summary({"packets": {"attempted": 13, "delivered": 7, "lost_fbl": 2, "lost_deadline": 4},
+                      "deadline_misses": 1})
+        with urllib.request.urlopen(f"http://{m.address}/metrics", timeout=5) as r:
+            text = r.read().decode()
+    finally:
+        m.close()
+    for line in ('cdc_packets_attempted_total{run_id="r2"} 13.0', 'cdc_packets_delivered_total{run_id="r2"} 7.0',
+                 'cdc_packets_lost_total{cause="fbl",run_id="r2"} 2.0',
+                 'cdc_packets_lost_total{cause="deadline",run_id="r2"} 4.0', 'cdc_run_finished{run_id="r2"} 1.0'):
+        assert line in text, line

@@ -1,6 +1,7 @@
 """``hybrid-plan-resid`` against its ablation ``hybrid-plan-noresid`` (the planner alone), paired per seed.
 
-    python -m services.experiments.plan_resid --maps-dir ../shared/maps [--seeds 0-4] [--out FILE.json]
+    python -m services.experiments.plan_resid --maps-dir ../shared/maps [--seeds 0-4] [--agents 64,128]
+        [--maps random-32-32-20,maze-32-32-4] [--rch 0.5,1] [--out FILE.json]
 
 Every run is a real batch episode (FBL channel, stochastic kernel, each controller's shipped
 defaults: intent ULs, the binding DL budget), both controllers on the same seeds; per cell the
@@ -71,12 +72,25 @@ def main(argv=None) -> int:
     p.add_argument("--maps-dir")
     p.add_argument("--seeds", default="0-4")
     p.add_argument("--steps", type=int, default=128)
+    p.add_argument("--agents", default=",".join(map(str, AGENTS)))
+    p.add_argument("--maps", default=",".join(MAPS))
+    p.add_argument("--rch", default=",".join(map(str, RCH)))
     p.add_argument("--out")
     a = p.parse_args(argv)
+
+    def parsed(flag: str, read):
+        try:
+            return read(getattr(a, flag))
+        except ValueError as e:
+            p.error(f"--{flag}: {e}")
+
     lo, _, hi = a.seeds.partition("-")
-    seeds = range(int(lo), int(hi or lo) + 1)
+    seeds = parsed("seeds", lambda v: range(int(lo), int(hi or lo) + 1))
+    agents = parsed("agents", lambda v: tuple(int(x) for x in v.split(",")))
+    rchs = parsed("rch", lambda v: tuple(float(x) for x in v.split(",")))
+    maps = tuple(x for x in a.maps.split(",") if x)
     t0 = time.perf_counter()
-    rows = compare(seeds=seeds, steps=a.steps, maps_dir=a.maps_dir)
+    rows = compare(maps=maps, agents=agents, rchs=rchs, seeds=seeds, steps=a.steps, maps_dir=a.maps_dir)
     print(table(rows))
     print(f"wall {time.perf_counter() - t0:.0f} s")
     if a.out:

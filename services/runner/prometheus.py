@@ -141,7 +141,15 @@ class RunMetrics:
 
     def on_summary(self, summary: dict) -> None:
         """The run's end: what only the final reports know (per-process bad messages and handler
-        errors, the steps with a deadline miss); then the run is marked finished."""
+        errors, the steps with a deadline miss, the last step's UL packets that reached the channel
+        after its DLs had gone out); then the run is marked finished."""
+        packets = summary.get("packets") or {}
+        for counter, key in ((self.attempted.labels(self.rid), "attempted"),
+                             (self.delivered.labels(self.rid), "delivered"),
+                             *((self.lost.labels(self.rid, c), k) for k, c in LOSS_CAUSES.items())):
+            short = int(packets.get(key, 0)) - counter._value.get()
+            if short > 0:  # (a counter only rises: one the per-step counts overran stays, and tests catch it)
+                counter.inc(short)
         for proc, n in (summary.get("bad_messages") or {}).items():
             self.bad.labels(self.rid, proc).inc(int(n))
         errors = summary.get("handler_errors") or {}

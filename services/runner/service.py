@@ -437,6 +437,12 @@ def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
                         tot[k] = tot.get(k, 0) + v
                 late = msg.get("late")
                 if isinstance(late, dict):  # the step's late counts (channel_emulator.process.LATE_COUNTERS)
+                    after = int(late.get("ul_after_step", 0))
+                    if after:  # exchanges of an earlier step, lost to its deadline after its counts went out
+                        counts = {**counts, "attempted": counts.get("attempted", 0) + after,
+                                  "lost_deadline": counts.get("lost_deadline", 0) + after}
+                        for k in ("attempted", "lost_deadline"):
+                            tot[k] = tot.get(k, 0) + after
                     acc = finals.setdefault("_link_late", {"late_steps": []})
                     for k, v in late.items():
                         if k == "late_step":
