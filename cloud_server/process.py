@@ -8,9 +8,12 @@ the cloud deadline: a slow cloud genuinely loses its DL.
 
 The goals come at the step's start, before the delivered UL: the cloud fills their distance
 fields then (:meth:`FieldCache.fill`), while the UL phase runs and it would otherwise be idle,
-so the plan does not redo them against the cloud deadline (256 fresh goals at step 0: ~15 ms of
-BFS). The fields are a pure memo, so the plans equal batch mode's; with time dilation the plan
-starts no earlier than the goals' emulated arrival plus that BFS's CPU time.
+so the plan does not redo them against the cloud deadline. Step 0's goals (every agent's fresh
+goal: 256 BFS fields, 25-40 ms on a 64 x 64 map, more than the UL phase) come before the run's
+clock starts (services/world/process.py ``_clock``). The fields are a pure memo, so the plans
+equal batch mode's; with time dilation the plan starts no earlier than the goals' emulated
+arrival plus that BFS's CPU time, or at the UL's arrival where the fields were done before the
+step began.
 """
 from __future__ import annotations
 
@@ -73,9 +76,10 @@ def run_cloud(node: Node, controller, grid: Grid, num_agents: int, seed: int, st
             stats["work_cpu_s"] += cpu
             stats["work_wall_s"] += time.perf_counter() - c0
             stats["fields_cpu_s"] += cpu
-            if emulated:  # sent at the step's start (t0; emulated 0)
-                fields_ready[int(msg["t"])] = timing.at(msg.get("dilation")).arrival_s(
-                    0.0, int(msg.get("t0", recv_ns)), int(msg.get("_bus_ns", recv_ns))) + cpu
+            if emulated:  # sent at the step's start (t0; emulated 0), or before it (step 0's)
+                t0 = int(msg.get("t0", recv_ns))
+                fields_ready[int(msg["t"])] = 0.0 if time.time_ns() <= t0 else timing.at(
+                    msg.get("dilation")).arrival_s(0.0, t0, int(msg.get("_bus_ns", recv_ns))) + cpu
         for t in inbox.ready(Kind.ULRX, Kind.GOALS):
             m, goals = inbox.take(Kind.ULRX, t), np.asarray(inbox.take(Kind.GOALS, t)["goals"], np.int64)
             inbox.begin(t)

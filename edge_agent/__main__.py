@@ -82,8 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         stats = {"fatal": str(e)}
     finally:
         try:
-            node.publish(node.keys.metrics, "metrics", t=-1, source=f"edge/{args.edge_index}", final=True,
-                         stats=_lite(stats))
+            node.publish_final(f"edge/{args.edge_index}", stats=_lite(stats))
         finally:
             node.close()
             session.close()

@@ -38,7 +38,7 @@ def _connect(config_path: str, endpoint: str, run_id: str, role: str, bus_config
 
 def _finish(node, session, source: str, stats: dict) -> None:
     try:
-        node.publish(node.keys.metrics, "metrics", t=-1, source=source, final=True, stats=stats)
+        node.publish_final(source, stats=stats)
     finally:
         node.close()
         session.close()

@@ -96,6 +96,20 @@ def test_goal_fields_are_filled_on_arrival_and_the_plan_computes_none(dilated):
         assert dltx["emu_s"] >= stats["fields_cpu_s"] + dltx["compute_s"] - 1e-9
 
 
+def test_goals_whose_fields_were_done_before_the_step_began_cost_the_plan_no_time():
+    """Step 0's goals come before the run's clock starts (the world's ``_clock``): with the
+    fields done before t0, the plan starts at the UL's arrival and spends only its own CPU."""
+    now = time.time_ns()
+    t0 = now + int(5e9)  # the step begins well after the fields are done
+    timing = StepTiming(tpkt=0.1, dilation=12.0)
+    ctl = CountingPibt()
+    node = FakeNode(_step_messages(0, t0, t0, 0.03))  # the UL arrives at emulated 30 ms
+    stats = run_cloud(node, ctl, GRID, N, seed=0, steps=1, timing=timing)
+    assert stats["fields_cpu_s"] > 0 and ctl.bfs_in_plan == [0]
+    (kind, dltx), = node.sent
+    assert dltx["emu_s"] == pytest.approx(0.03 + dltx["compute_s"], abs=1e-9)
+
+
 WARM_SCRIPT = '''
 import sys
 import numba

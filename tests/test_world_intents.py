@@ -98,3 +98,29 @@ def test_a_final_step_on_time_adds_no_wait():
     w = summary["world"]
     assert w["intents_on_time"] == steps and w["late_intents"] == 0 and w["missing_intents"] == 0
     assert took < steps * tpkt + 0.5  # (generous for a loaded box: no 1 s straggler wait)
+
+
+def test_step_0_goals_go_out_before_the_clock_starts_and_later_goals_at_their_step():
+    """The task manager's first assignment reaches the cloud before step 0 begins (its 256 fresh
+    distance fields are then not filled against step 0's cloud deadline); every later step's goals
+    go out once, at its start, after its observations."""
+    tpkt, steps = 0.05, 3
+    node = FakeWorldNode(lambda t: 0.005)
+    sent: list[tuple[str, int, int]] = []  # (key, step, wall ns)
+    answer = node.publish_raw
+
+    def publish_raw(key, data):
+        if key in (node.keys.goals, node.keys.obs(0)):
+            msg = schemas.decode(data)
+            sent.append((key, int(msg["obs"].t if key == node.keys.obs(0) else msg["t"]), time.time_ns()))
+        answer(key, data)
+
+    node.publish_raw = publish_raw
+    loop = _world(node, steps, tpkt)
+    start = time.time_ns() + int(0.2e9)
+    loop.run(start)
+    goals = [(t, ns) for k, t, ns in sent if k == node.keys.goals]
+    assert [t for t, _ in goals] == list(range(steps))  # one goals message per step
+    assert goals[0][1] < start  # step 0's before the clock started
+    obs_ns = {t: ns for k, t, ns in sent if k == node.keys.obs(0)}
+    assert all(obs_ns[t] <= ns for t, ns in goals[1:])  # the others at their step, after its observations

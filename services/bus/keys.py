@@ -54,6 +54,10 @@ class Keys:
     def intent_all(self) -> str:
         return f"{self.root}/intent/*"
 
+    def final_ack(self, source: str) -> str:
+        """The launcher's receipt of process ``source``'s final report (``edge/3``, ``channel``, ...)."""
+        return f"{self.root}/ack/{source}"
+
     def d2d(self, edge: int) -> str:
         """Edge ``edge``'s d2d inbox: FOV peers' hidden states sent to it by the other edges."""
         return f"{self.root}/d2d/{edge}"

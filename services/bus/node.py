@@ -20,6 +20,11 @@ from .keys import Keys
 from .session import BLOCK
 
 
+# A final report is sent again this often until the launcher's receipt comes, for at most FINAL_ACK_S.
+FINAL_RESEND_S = 0.5
+FINAL_ACK_S = 5.0
+
+
 class Node:
     def __init__(self, session: "zenoh.Session", keys: Keys, role: str, raw_tap=None):
         self.session = session
@@ -57,6 +62,29 @@ class Node:
             self._pubs[key] = pub
         pub.put(data)
         return len(data)
+
+    def publish_final(self, source: str, wait_s: float = FINAL_ACK_S, **fields) -> bool:
+        """The process's final report on the run's metrics key, sent again every
+        :data:`FINAL_RESEND_S` until the launcher acknowledges it (``keys.final_ack``), at most
+        ``wait_s``. A put made just before the session closes can be lost: one edge's report of
+        64 did not reach the launcher in a 1,000-step soak, and only it holds that edge's counts.
+        The receipt's subscriber is declared before the first put, so it reaches the router
+        first. True if acknowledged."""
+        got = threading.Event()
+        sub = self.session.declare_subscriber(self.keys.final_ack(source), lambda sample: got.set())
+        try:
+            data = schemas.encode(schemas.Kind.METRICS, t=-1, source=source, final=True, **fields)
+            deadline = time.monotonic() + wait_s
+            while True:
+                self.publish_raw(self.keys.metrics, data)
+                left = deadline - time.monotonic()
+                if got.wait(max(0.0, min(FINAL_RESEND_S, left))) or left <= FINAL_RESEND_S:
+                    return got.is_set()
+        finally:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
 
     # ------------------------------------------------------------ receiving
     def _decode(self, sample) -> dict | None:

@@ -426,7 +426,9 @@ def _drain(launch, finals, on_step, bar, recorder, timeout) -> int | None:
         if kind == "metrics":
             src = msg.get("source")
             if msg.get("final"):
-                finals[src] = msg
+                finals[src] = msg  # (a report sent again before its receipt came is the same report)
+                if isinstance(src, str):
+                    launch.node.publish(launch.keys.final_ack(src), schemas.Kind.CONTROL, cmd="ack")
             elif src == "channel":
                 counts = msg.get("counts", {})
                 link[int(msg["t"])] = counts

@@ -142,6 +142,14 @@ class WorldLoop:
         self.k_steps.append(self.timing.k)
         with self.work.work():
             batch, msgs = _encode_step(self.env, t, t0, self.parts, self.timing.dilation)
+        if t == 0:
+            # The task manager's first assignment goes out before the run's clock starts, as a
+            # real fleet's initial tasks are known before operations begin: the cloud fills
+            # every agent's fresh distance field then (256 goals on a 64 x 64 map: 25-40 ms of
+            # CPU, more than the UL phase), not against step 0's cloud deadline. Later steps'
+            # goals go out at their start (a handful of new goals each).
+            self.node.publish_raw(self.keys.goals, msgs[0])
+            msgs = (None, msgs[1])
         sleep_until(t0)
         return t0, batch, msgs
 
@@ -152,7 +160,8 @@ class WorldLoop:
         # and the recorder), then the task manager's goals (for the cloud: never positions).
         goals, state = msgs
         self.node.publish_raw(self.keys.state, state)
-        self.node.publish_raw(self.keys.goals, goals)
+        if goals is not None:  # (step 0's went out before its start: _clock)
+            self.node.publish_raw(self.keys.goals, goals)
         return time.time_ns()
 
     def _live_edges(self) -> set[int]:
