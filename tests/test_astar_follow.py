@@ -58,7 +58,7 @@ def test_static_cost_equals_brute_force_mean_bfs(grid):
 
 
 def test_weighted_field_with_unit_costs_is_bfs():
-    grid = resolve_map("random-32-32-20", "../shared/maps")
+    grid = resolve_map("gen:random:32x32:0.2:seed=3")  # (generated: the test runs without ../shared)
     unit = np.where(grid.obstacles.ravel(), np.inf, 1.0)
     for goal in grid.free_cells[::97]:
         bfs = FieldCache(grid).field(goal).astype(np.float64)
@@ -68,7 +68,7 @@ def test_weighted_field_with_unit_costs_is_bfs():
 
 
 def test_shortest_path_when_no_costs_apply():
-    grid = resolve_map("maze-32-32-4", "../shared/maps")
+    grid = resolve_map("gen:maze:32x32:4:seed=3")  # (generated: the test runs without ../shared)
     cache = FieldCache(grid)
     free = grid.free_cells
     rng = np.random.default_rng(0)
@@ -134,7 +134,7 @@ def test_lockstep_service_reproduces_batch(tmp_path):
 
 
 def test_fields_kept_past_their_bound_stay_correct():
-    grid = resolve_map("random-32-32-20", "../shared/maps")
+    grid = resolve_map("gen:random:32x32:0.2:seed=3")  # (generated: the test runs without ../shared)
     ctl = AStarFollow()
     ctl.reset(grid, np.arange(2), FieldCache(grid), 0)
     free = grid.free_cells
