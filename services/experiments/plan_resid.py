@@ -84,8 +84,11 @@ def main(argv=None) -> int:
         except ValueError as e:
             p.error(f"--{flag}: {e}")
 
-    lo, _, hi = a.seeds.partition("-")
-    seeds = parsed("seeds", lambda v: range(int(lo), int(hi or lo) + 1))
+    def seed_range(v: str) -> range:
+        lo, _, hi = v.partition("-")
+        return range(int(lo), int(hi or lo) + 1)
+
+    seeds = parsed("seeds", seed_range)
     agents = parsed("agents", lambda v: tuple(int(x) for x in v.split(",")))
     rchs = parsed("rch", lambda v: tuple(float(x) for x in v.split(",")))
     maps = tuple(x for x in a.maps.split(",") if x)
