@@ -101,6 +101,12 @@ class AStarFollow:
             self._seen.reshape(-1)[rows * self._seen.shape[1] + cells] += 1.0  # (distinct per row)
 
     def act(self, obs: Observation) -> np.ndarray:
+        return self.plan(obs)[0]
+
+    def plan(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """-> (the moves' logits (n, 5): minus each move's plan cost; ``through`` (n, s+2, s+2):
+        the cost of a plan through each cell of the robot's window, an inf ring around it), which
+        :func:`plan_path` walks down to draw the plan."""
         n, k = obs.n, int(self.horizon)
         self._observe(obs)
         s = 2 * k + 1
@@ -127,4 +133,35 @@ class AStarFollow:
         # Moves' plan costs from the window's centre: stay, up, down, left, right (action order).
         q = np.stack([inner[:, k, k], inner[:, k - 1, k], inner[:, k + 1, k], inner[:, k, k - 1],
                       inner[:, k, k + 1]], axis=1)
-        return np.negative(np.minimum(q, _BLOCKED))
+        return np.negative(np.minimum(q, _BLOCKED)), u
+
+
+def plan_path(through: np.ndarray, fov: int) -> np.ndarray:
+    """The plan drawn in the robot's FOV (n, fov, fov), 1 on the cells it enters: from the
+    window's centre, each time the neighbour whose plan through it costs least, for as many moves
+    as the window has (``horizon``); a walk stops where no neighbour is cheaper than the cell it is
+    on (the goal, or a plan that waits), and cells outside the FOV are not drawn."""
+    n, s2 = through.shape[0], through.shape[1]
+    k = (s2 - 2) // 2  # the window's centre, in the ringed array's coordinates minus one
+    r = np.full(n, k + 1, np.int64)
+    c = np.full(n, k + 1, np.int64)
+    rows = np.arange(n)
+    out = np.zeros((n, fov, fov), np.float32)
+    half = fov // 2
+    here = through[rows, r, c]
+    live = np.ones(n, bool)
+    for _ in range(k):
+        nb = np.stack([through[rows, r - 1, c], through[rows, r + 1, c], through[rows, r, c - 1],
+                       through[rows, r, c + 1]], axis=1)
+        best = nb.argmin(1)
+        cost = nb[rows, best]
+        live &= np.isfinite(cost) & (cost < here)
+        if not live.any():
+            break
+        r = np.where(live, r + np.array([-1, 1, 0, 0])[best], r)
+        c = np.where(live, c + np.array([0, 0, -1, 1])[best], c)
+        here = np.where(live, cost, here)
+        dr, dc = r - (k + 1), c - (k + 1)
+        inside = live & (np.abs(dr) <= half) & (np.abs(dc) <= half)
+        out[rows[inside], dr[inside] + half, dc[inside] + half] = 1.0
+    return out

@@ -16,6 +16,7 @@ import importlib
 
 from .astar_follow import AStarFollow
 from .local_astar import AStarPlain, LocalAStar
+from .local_follow import LocalFollow
 from .local_gru import LocalGru, LocalGruNoIL
 from .stay import Stay
 
@@ -25,6 +26,7 @@ EDGE_CONTROLLERS: dict[str, type] = {
     "astar-follow": AStarFollow,
     "local-gru": LocalGru,
     "local-gru-noil": LocalGruNoIL,
+    "local-follow": LocalFollow,
     "stay": Stay,
 }
 

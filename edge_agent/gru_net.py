@@ -100,10 +100,13 @@ class GruNet:
             if not isinstance(cfg, dict) or any(k not in cfg for k in keys):
                 raise CheckpointError(f"{p}: field '__info__.config' must hold {', '.join(keys)}")
             f, c1, c2, c3, fc, d_h = (int(cfg[k]) for k in keys[:6])
-            if f < 5 or min(c1, c2, c3, fc, d_h) < 1:
+            # in_ch: the FOV's channels (3: obstacles, agents, guide; local-follow adds its plan);
+            # checkpoints written before the field existed have 3
+            in_ch = int(cfg.get("in_ch", 3))
+            if f < 5 or min(c1, c2, c3, fc, d_h, in_ch) < 1:
                 raise CheckpointError(f"{p}: field '__info__.config' has invalid sizes {cfg}")
             rec = bool(cfg["recurrent"])
-            w1 = self._field(z, "conv1.weight", (c1, 3, 3, 3))
+            w1 = self._field(z, "conv1.weight", (c1, in_ch, 3, 3))
             b1 = self._field(z, "conv1.bias", (c1,))
             w2 = self._field(z, "conv2.weight", (c2, c1, 3, 3))
             b2 = self._field(z, "conv2.bias", (c2,))
@@ -124,9 +127,9 @@ class GruNet:
             bp = self._field(z, "pi.bias", (N_ACTIONS,))
             wv = self._field(z, "v.weight", (1, d_h))
             bv = self._field(z, "v.bias", (1,))
-        self.fov, self.d_h, self.recurrent = f, d_h, rec
-        # conv1 reads the CHW FOV (3, f, f) with padding 1; later layers read (cells, channels) rows.
-        self._i1, h1, _ = _patch_index(f, f, 3, 3, 1, chw=True)
+        self.fov, self.d_h, self.recurrent, self.in_ch = f, d_h, rec, in_ch
+        # conv1 reads the CHW FOV (in_ch, f, f) with padding 1; later layers read (cells, channels) rows.
+        self._i1, h1, _ = _patch_index(f, f, in_ch, 3, 1, chw=True)
         self._i2, h2, _ = _patch_index(h1, h1, c1, 3, 0, chw=False)
         self._i3, h3, _ = _patch_index(h2, h2, c2, 3, 0, chw=False)
         self._w1, self._b1 = np.ascontiguousarray(w1.reshape(c1, -1).T), b1
@@ -146,20 +149,21 @@ class GruNet:
             self._w_ff, self._b_ff = np.ascontiguousarray(w_ff.T), b_ff
         self._w_heads = np.ascontiguousarray(np.concatenate([wp, wv], 0).T)  # (d_h, 6)
         self._b_heads = np.concatenate([bp, bv])
-        return {k: cfg[k] for k in keys}, info.get("meta", {})
+        return {**{k: cfg[k] for k in keys}, "in_ch": in_ch}, info.get("meta", {})
 
     def zero_state(self, n: int) -> np.ndarray:
         return np.zeros((n, self.d_h), np.float32)
 
     def step(self, fov: np.ndarray, goal_vec: np.ndarray, coords: np.ndarray, h: np.ndarray):
-        """(fov (n,3,F,F), goal_vec (n,2), coords (n,2), h (n,d_h)) -> (logits (n,5), value (n,), h_t).
+        """(fov (n,C,F,F), goal_vec (n,2), coords (n,2), h (n,d_h)) -> (logits (n,5), value (n,), h_t).
         Logits are unmasked; masking happens at selection (``select_actions``)."""
         n = fov.shape[0]
-        if fov.shape[1:] != (3, self.fov, self.fov):
-            raise ValueError(f"fov: the checkpoint {self.path} expects (n, 3, {self.fov}, {self.fov}), got {fov.shape}")
+        if fov.shape[1:] != (self.in_ch, self.fov, self.fov):
+            raise ValueError(f"fov: the checkpoint {self.path} expects (n, {self.in_ch}, {self.fov}, {self.fov}), "
+                             f"got {fov.shape}")
         c1, c2, c3 = self._c
         k1, k2, k3 = self._cells
-        x = np.empty((n, 3 * self.fov * self.fov + 1), np.float32)
+        x = np.empty((n, self.in_ch * self.fov * self.fov + 1), np.float32)
         x[:, :-1] = fov.reshape(n, -1)
         x[:, -1] = 0.0
         a = np.matmul(x.take(self._i1, axis=1), self._w1)  # (n, k1, c1): one product per agent

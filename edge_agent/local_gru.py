@@ -63,9 +63,13 @@ class LocalGru:
             raise ValueError(f"agent_ids: agent {e.args[0]} is not hosted by this controller") from None
 
     def act(self, obs: Observation) -> np.ndarray:
+        return self._step(obs.fov, obs)
+
+    def _step(self, fov: np.ndarray, obs: Observation) -> np.ndarray:
+        """One step of the network on ``fov`` (the observation's, or one built from it)."""
         rows = self._rows(obs.agent_ids)
         h = self.hidden if rows is None else self.hidden[rows]
-        logits, _, h_new = self.net.step(obs.fov, obs.goal_vec, obs.coords, h)
+        logits, _, h_new = self.net.step(fov, obs.goal_vec, obs.coords, h)
         if rows is None:
             self.hidden = h_new
         else:

@@ -35,6 +35,7 @@ class NetConfig:
     fc: int = 128
     d_h: int = 128
     recurrent: bool = True  # False: the feed-forward ablation (the GRU replaced by a linear+tanh layer)
+    in_ch: int = 3  # FOV channels: obstacles, agents, guide (+ the on-board plan: local-follow's 4)
 
 
 def frozen_convs(convs, in_channels: int, size: int):
@@ -73,7 +74,7 @@ class LocalNet(nn.Module):
         f = cfg.fov
         if f < 5:
             raise ValueError(f"fov: the network needs a FOV of at least 5, got {f}")
-        self.conv1 = nn.Conv2d(3, cfg.c1, 3, padding=1)
+        self.conv1 = nn.Conv2d(cfg.in_ch, cfg.c1, 3, padding=1)
         self.conv2 = nn.Conv2d(cfg.c1, cfg.c2, 3)
         self.conv3 = nn.Conv2d(cfg.c2, cfg.c3, 3)
         flat = cfg.c3 * (f - 4) * (f - 4)
@@ -136,7 +137,7 @@ def count(net: LocalNet) -> tuple[int, int]:
     c = net.cfg
     f = c.fov
     params = sum(p.numel() for p in net.parameters())
-    macs = f * f * c.c1 * 3 * 9 + (f - 2) ** 2 * c.c2 * c.c1 * 9 + (f - 4) ** 2 * c.c3 * c.c2 * 9
+    macs = f * f * c.c1 * c.in_ch * 9 + (f - 2) ** 2 * c.c2 * c.c1 * 9 + (f - 4) ** 2 * c.c3 * c.c2 * 9
     macs += (c.c3 * (f - 4) ** 2 + 4) * c.fc
     macs += (3 * c.fc * c.d_h + 3 * c.d_h * c.d_h) if c.recurrent else c.fc * c.d_h
     macs += c.d_h * (N_ACTIONS + 1)

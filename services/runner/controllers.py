@@ -42,6 +42,7 @@ import numpy as np
 from edge_agent.astar_follow import AStarFollow
 from edge_agent.controllers import edge_ref
 from edge_agent.local_astar import AStarPlain, LocalAStar
+from edge_agent.local_follow import LocalFollow
 from edge_agent.local_gru import LocalGru, LocalGruNoIL
 from edge_agent.stay import Stay
 from services.mapf.controller import CloudController, EdgeController
@@ -209,6 +210,9 @@ _ALL = [
                    "on-board CNN-GRU policy (behaviour cloning, then actor-critic); NumPy inference"),
     ControllerSpec("local-gru-noil", LocalGruNoIL, None,
                    "the CNN-GRU trained by actor-critic from scratch (the paper's no-imitation ablation)"),
+    ControllerSpec("local-follow", LocalFollow, None,
+                   "on-board CNN-GRU reading astar-follow's plan as a fourth FOV channel (a learned follower); "
+                   "NumPy inference"),
     ControllerSpec("stay", Stay, None,
                    "every robot stays, no computation: measures the emulator's own floor"),
     ControllerSpec("reserve-astar", LocalAStar, _reservation,

@@ -39,7 +39,9 @@ from services.learn.local_net import LocalNet, NetConfig, count, export_npz, loa
 from services.mapf import rng as streams
 from services.mapf.env import EnvConfig, LifelongEnv
 from services.mapf.heuristics import DistanceCache
-from services.train.common import Cell, Expert, Log, evaluate, parse_cells, parse_eval_cells, start_run
+from services.train.common import (Cell, Expert, Log, check_policy, evaluate, net_input, parse_cells,
+                                   parse_eval_cells, start_run)
+from services.train.rewards import displacement
 from services.train.rl import (RewardConfig, anneal, gae, gradient_step, keep_snapshot, load_state, policy_terms,
                                save_state, step_rewards, weighted_nll)
 
@@ -47,10 +49,12 @@ from services.train.rl import (RewardConfig, anneal, gae, gradient_step, keep_sn
 @dataclass
 class ACConfig(RewardConfig):
     seed: int = 0
+    policy: str = "local-gru"  # or "local-follow" (the on-board plan as a fourth FOV channel)
     init: str | None = "runs/train/local-bc/local-gru.npz"  # None: from scratch (local-gru-noil)
     expert: str = "pibt"  # labels for the auxiliary BC term
     maps: tuple[str, ...] = ("maze-32-32-4", "random-32-32-20", "random-64-64-20", "den312d")
     agents: tuple[int, ...] = (32, 64, 128, 256)
+    cells: tuple[str, ...] = ()  # "map/N" training cells added to maps x agents (a map too small for every N)
     maps_dir: str | None = None
     steps: int = 128  # episode horizon (a multiple of rollout)
     eps: tuple[float, float, float] = (0.05, 0.05, 0.0)
@@ -67,6 +71,7 @@ class ACConfig(RewardConfig):
     entropy: float = 0.01
     value_coef: float = 0.5
     target_tau: float = 0.02  # Polyak rate of the delayed target network
+    r_follow: float = 0.0  # local-follow: added when a robot enters its plan's next cell (Follower's reward)
     bc_coef: float = 0.5  # auxiliary BC weight at the start, annealed linearly to 0 ...
     bc_anneal_frac: float = 0.5  # ... over this fraction of the iterations
     grad_clip: float = 1.0
@@ -86,13 +91,14 @@ class Envs:
         self.cfg = cfg
         pool = [c for c in cells if c.agents <= n_max] or [min(cells, key=lambda c: c.agents)]
         self.cells = [pool[int(rng.integers(len(pool)))] for _ in range(cfg.envs)]
-        self.envs, self.experts = [], []
+        self.envs, self.experts, self.inputs = [], [], []
         for k, c in enumerate(self.cells):
             grid = c.grid(cfg.maps_dir)
             seed = 10_000 + 1000 * cfg.seed + 16 * episode + k
             cache = DistanceCache(grid)
             env = LifelongEnv(grid, EnvConfig(agents=c.agents, steps=cfg.steps, seed=seed, eps=cfg.eps), None, cache)
             self.envs.append(env)
+            self.inputs.append(net_input(cfg.policy, grid, c.agents, seed))
             self.experts.append(Expert(cfg.expert, grid, c.agents, cache, seed, cfg.tau_ms) if cfg.bc_coef > 0 else None)
         self.sizes = [c.agents for c in self.cells]
         self.bounds = np.concatenate([[0], np.cumsum(self.sizes)])
@@ -104,6 +110,17 @@ class Envs:
     def observe(self):
         return [e.observe() for e in self.envs]
 
+    def fov(self, obs_list) -> np.ndarray:
+        """The network's FOV input of every agent (the policy's own input rule, per env)."""
+        return np.concatenate([rule(o) for rule, o in zip(self.inputs, obs_list)])
+
+
+def on_plan(fov: np.ndarray, pos0: np.ndarray, pos1: np.ndarray, width: int) -> np.ndarray:
+    """1 where a robot moved onto a cell of the plan it was shown (the FOV's last channel), else 0."""
+    dr, dc = displacement(pos0, pos1, width)
+    c = fov.shape[-1] // 2
+    return fov[np.arange(len(pos0)), -1, c + dr, c + dc] * ((dr != 0) | (dc != 0))
+
 
 def cat(obs_list, name):
     return np.concatenate([getattr(o, name) for o in obs_list])
@@ -111,7 +128,10 @@ def cat(obs_list, name):
 
 def make_nets(cfg: ACConfig) -> tuple[LocalNet, LocalNet]:
     """The policy (from ``init``, or a uniform policy from scratch) and its delayed target copy."""
-    net = load_npz(cfg.init) if cfg.init else LocalNet(NetConfig())
+    in_ch = check_policy(cfg.policy)
+    net = load_npz(cfg.init) if cfg.init else LocalNet(NetConfig(in_ch=in_ch))
+    if net.cfg.in_ch != in_ch:
+        raise ValueError(f"--init: {cfg.init} has {net.cfg.in_ch} FOV channels, --policy {cfg.policy} needs {in_ch}")
     if not cfg.init:
         nn.init.zeros_(net.pi.weight)  # a uniform policy at the start
         nn.init.zeros_(net.pi.bias)
@@ -156,7 +176,8 @@ def rollout(cfg: ACConfig, net: LocalNet, envs: Envs, h: torch.Tensor, rng: np.r
     completed = 0
     for _ in range(cfg.rollout):
         ol = envs.observe()
-        fov, gv, co, mask = (cat(ol, k) for k in ("fov", "goal_vec", "coords", "mask"))
+        fov = envs.fov(ol)
+        gv, co, mask = (cat(ol, k) for k in ("goal_vec", "coords", "mask"))
         with torch.no_grad():
             logits, value, h = net.step(torch.from_numpy(fov), torch.from_numpy(gv), torch.from_numpy(co), h)
             logp_all = torch.log_softmax(masked_logits(logits, torch.from_numpy(mask)), -1)
@@ -171,6 +192,8 @@ def rollout(cfg: ACConfig, net: LocalNet, envs: Envs, h: torch.Tensor, rng: np.r
             pos0 = env.pos.copy()
             info = env.step(act[a:b])
             rew[a:b] = step_rewards(cfg, o, info, pos0, env.pos, env.grid.width)
+            if cfg.r_follow:
+                rew[a:b] += cfg.r_follow * on_plan(fov[a:b], pos0, env.pos, env.grid.width)
             completed += int(info.completed.sum())
         for k, v in (("fov", fov), ("goal_vec", gv), ("coords", co), ("mask", mask), ("action", act),
                      ("logp", logp_all.numpy()[np.arange(len(act)), act]), ("value", value.numpy()),
@@ -179,7 +202,7 @@ def rollout(cfg: ACConfig, net: LocalNet, envs: Envs, h: torch.Tensor, rng: np.r
     ol = envs.observe()
     return Rollout({k: torch.from_numpy(np.stack(buf[k])) for k in ("fov", "goal_vec", "coords", "mask")},
                    *(np.stack(buf[k]) for k in ("action", "logp", "value", "reward", "label")), completed, h,
-                   [torch.from_numpy(cat(ol, k)) for k in ("fov", "goal_vec", "coords")])
+                   [torch.from_numpy(envs.fov(ol))] + [torch.from_numpy(cat(ol, k)) for k in ("goal_vec", "coords")])
 
 
 def targets(cfg: ACConfig, net: LocalNet, target: LocalNet, ro: Rollout,
@@ -235,15 +258,15 @@ def carry_over(cfg: ACConfig, net: LocalNet, target: LocalNet, ro: Rollout, h0: 
 
 def evaluate_export(cfg: ACConfig, net: LocalNet, out: Path, eval_cells: list[Cell], it: int, row: dict,
                     best: float) -> float:
-    """Exports ``local-gru.npz``, adds its evaluation TNCT to ``row``, keeps the snapshot and the
+    """Exports ``POLICY.npz``, adds its evaluation TNCT to ``row``, keeps the snapshot and the
     best export; returns the best score."""
-    path = out / "local-gru.npz"
-    export_npz(net, str(path), meta={"stage": "ac", "seed": cfg.seed, "init": cfg.init, "iteration": it,
-                                      "wall_s": row["wall_s"]})
-    ev = evaluate(str(path), eval_cells, list(cfg.eval_seeds), cfg.maps_dir, 128)
+    path = out / f"{cfg.policy}.npz"
+    export_npz(net, str(path), meta={"stage": "ac", "policy": cfg.policy, "seed": cfg.seed, "init": cfg.init,
+                                      "iteration": it, "wall_s": row["wall_s"]})
+    ev = evaluate(str(path), eval_cells, list(cfg.eval_seeds), cfg.maps_dir, 128, controller=cfg.policy)
     row.update({f"eval/{k}": v for k, v in ev.items()})
     score = float(np.mean(list(ev.values()))) if ev else float("-inf")
-    return keep_snapshot(path, out, it, score, best, "local-gru-best.npz")
+    return keep_snapshot(path, out, it, score, best, f"{cfg.policy}-best.npz")
 
 
 def train(cfg: ACConfig, progress: bool = True) -> dict:
@@ -252,7 +275,7 @@ def train(cfg: ACConfig, progress: bool = True) -> dict:
     if cfg.steps % cfg.rollout:
         raise ValueError(f"steps: must be a multiple of rollout ({cfg.rollout}), got {cfg.steps}")
     out = start_run(cfg)
-    cells, eval_cells = parse_cells(cfg.maps, cfg.agents), parse_eval_cells(cfg.eval_cells)
+    cells, eval_cells = parse_cells(cfg.maps, cfg.agents) + parse_eval_cells(cfg.cells), parse_eval_cells(cfg.eval_cells)
     net, target = make_nets(cfg)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     rng = np.random.default_rng([cfg.seed, streams.TRAIN_AC])

@@ -29,16 +29,19 @@ from services.learn.local_net import LocalNet, NetConfig, count, export_npz, mas
 from services.mapf import rng as streams
 from services.mapf.env import EnvConfig, LifelongEnv
 from services.mapf.heuristics import DistanceCache
-from services.train.common import Cell, Expert, Log, evaluate, parse_cells, parse_eval_cells, start_run
+from services.train.common import (Cell, Expert, Log, check_policy, evaluate, net_input, parse_cells,
+                                   parse_eval_cells, start_run)
 from services.train.rl import gradient_step, load_state, save_state, weighted_nll
 
 
 @dataclass
 class BCConfig:
     seed: int = 0
+    policy: str = "local-gru"  # or "local-follow" (the on-board plan as a fourth FOV channel)
     expert: str = "pibt"  # "pibt" or "odrm" (the paper's ODrM* expert)
     maps: tuple[str, ...] = ("maze-32-32-4", "random-32-32-20", "random-64-64-20", "den312d")
     agents: tuple[int, ...] = (32, 64, 128, 256)
+    cells: tuple[str, ...] = ()  # "map/N" training cells added to maps x agents (a map too small for every N)
     maps_dir: str | None = None
     episodes: int = 2  # expert episodes per cell (seeds 1000 + ...; evaluation uses seeds < 1000)
     steps: int = 128
@@ -77,19 +80,21 @@ def collect(cfg: BCConfig, cells: list[Cell], episodes: int, seed0: int, student
             cache = DistanceCache(grid)
             env = LifelongEnv(grid, EnvConfig(agents=c.agents, steps=cfg.steps, seed=seed, eps=cfg.eps), None, cache)
             expert = Expert(cfg.expert, grid, c.agents, cache, seed, cfg.tau_ms)
+            fov_of = net_input(cfg.policy, grid, c.agents, seed)
             h = None if student is None else student.zero_state(c.agents)
             traj = {k: [] for k in cols}
             while not env.done:
                 obs = env.observe()
+                fov = fov_of(obs)
                 label = expert.actions(env.t, obs)
                 act = label
                 if student is not None:
                     with torch.no_grad():
-                        logits, _, h = student.step(torch.from_numpy(obs.fov), torch.from_numpy(obs.goal_vec),
+                        logits, _, h = student.step(torch.from_numpy(fov), torch.from_numpy(obs.goal_vec),
                                                     torch.from_numpy(obs.coords), h)
                         p = torch.softmax(masked_logits(logits, torch.from_numpy(obs.mask)), -1).numpy()
                     act = (p.cumsum(1) < rng.random((c.agents, 1))).sum(1).clip(0, 4)
-                for k, v in (("fov", obs.fov), ("goal_vec", obs.goal_vec), ("coords", obs.coords),
+                for k, v in (("fov", fov), ("goal_vec", obs.goal_vec), ("coords", obs.coords),
                              ("mask", obs.mask), ("label", label)):
                     traj[k].append(v)
                 env.step(act)
@@ -172,18 +177,20 @@ def evaluate_export(cfg: BCConfig, net: LocalNet, out: Path, eval_cells: list[Ce
     """At a round's end: held-out accuracy, the exports (``local-gru.npz`` and the round's own;
     BC-only = round 0) and their evaluation TNCT, into ``row``."""
     row["val_acc"] = accuracy(net, val, cfg)
-    export_npz(net, str(out / "local-gru.npz"), meta=_meta(cfg, row))
-    export_npz(net, str(out / f"local-gru-round{rnd}.npz"), meta=_meta(cfg, row))
-    ev = evaluate(str(out / "local-gru.npz"), eval_cells, list(cfg.eval_seeds), cfg.maps_dir, cfg.steps)
+    export_npz(net, str(out / f"{cfg.policy}.npz"), meta=_meta(cfg, row))
+    export_npz(net, str(out / f"{cfg.policy}-round{rnd}.npz"), meta=_meta(cfg, row))
+    ev = evaluate(str(out / f"{cfg.policy}.npz"), eval_cells, list(cfg.eval_seeds), cfg.maps_dir, cfg.steps,
+                  controller=cfg.policy)
     row.update({f"eval/{k}": v for k, v in ev.items()})
 
 
 def train(cfg: BCConfig, progress: bool = True) -> dict:
     from tqdm import tqdm
 
+    in_ch = check_policy(cfg.policy)
     out = start_run(cfg)
-    cells, eval_cells = parse_cells(cfg.maps, cfg.agents), parse_eval_cells(cfg.eval_cells)
-    net = LocalNet(NetConfig(recurrent=cfg.recurrent))
+    cells, eval_cells = parse_cells(cfg.maps, cfg.agents) + parse_eval_cells(cfg.cells), parse_eval_cells(cfg.eval_cells)
+    net = LocalNet(NetConfig(recurrent=cfg.recurrent, in_ch=in_ch))
     params, macs = count(net)
     print(f"local net: {params} parameters, {macs} multiply-adds per agent-step")
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -238,5 +245,5 @@ def train(cfg: BCConfig, progress: bool = True) -> dict:
 
 
 def _meta(cfg: BCConfig, row: dict) -> dict:
-    return {"stage": "bc", "seed": cfg.seed, "expert": cfg.expert, "dagger_rounds": cfg.dagger_rounds,
+    return {"stage": "bc", "policy": cfg.policy, "seed": cfg.seed, "expert": cfg.expert, "dagger_rounds": cfg.dagger_rounds,
             "epochs": row.get("epochs_total"), "wall_s": row.get("wall_s"), "val_acc": row.get("val_acc")}

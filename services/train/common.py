@@ -31,6 +31,26 @@ from services.mapf.heuristics import DistanceCache
 from services.mapf.maps import resolve_map
 
 EXPERTS = {"odrm": "odrm-astar", "pibt": "pibt"}
+POLICIES = {"local-gru": 3, "local-follow": 4}  # the on-board networks trained here -> their FOV channels
+
+
+def check_policy(policy: str) -> int:
+    if policy not in POLICIES:
+        raise ValueError(f"--policy: must be one of {', '.join(POLICIES)}, got {policy!r}")
+    return POLICIES[policy]
+
+
+def net_input(policy: str, grid: Grid, agents: int, seed: int):
+    """The rule that turns one episode's observations into the network's FOV input: the
+    observation's own for ``local-gru``, ``edge_agent.local_follow.FollowInput`` (the on-board
+    plan as a fourth channel) for ``local-follow`` -- the edge controller's own code."""
+    if policy == "local-gru":
+        return lambda obs: obs.fov
+    from edge_agent.local_follow import FollowInput
+
+    rule = FollowInput()
+    rule.reset(grid, np.arange(agents, dtype=np.int64), None, seed)
+    return rule
 
 
 def seed_everything(seed: int, threads: int) -> None:
@@ -66,7 +86,13 @@ def parse_cells(maps: tuple[str, ...], agents: tuple[int, ...]) -> list[Cell]:
 
 def parse_eval_cells(specs: tuple[str, ...]) -> list[Cell]:
     """``("map/N", ...)`` -> cells."""
-    return [Cell(s.split("/")[0], int(s.split("/")[1])) for s in specs]
+    out = []
+    for s in specs:
+        m, _, n = s.rpartition("/")
+        if not m or not n.isdigit() or int(n) < 1:
+            raise ValueError(f"cell {s!r}: expected MAP/N with N a positive integer")
+        out.append(Cell(m, int(n)))
+    return out
 
 
 class Expert:
@@ -94,7 +120,9 @@ def evaluate(weights: str, cells: list[Cell], seeds: list[int], maps_dir: str | 
     from services.runner.batch import BatchRun
     from services.runner.config import RunConfig
 
-    key = "CDC_LOCAL_GRU_NOIL_WEIGHTS" if controller == "local-gru-noil" else "CDC_LOCAL_GRU_WEIGHTS"
+    from edge_agent.controllers import EDGE_CONTROLLERS
+
+    key = EDGE_CONTROLLERS[controller].env_override
     old = os.environ.get(key)
     os.environ[key] = str(weights)
     try:
