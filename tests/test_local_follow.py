@@ -166,3 +166,33 @@ def test_bad_training_flags_are_one_line_errors(tmp_path, flags, message):
     r = run_cdc("train", "local", "--stage", "bc", *flags, "--out", str(tmp_path / "o"), "--quiet")
     assert r.returncode != 0
     assert message in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_bench_local_pairs_follow_with_gru_and_times_the_whole_act(follow_weights, monkeypatch):
+    from services.experiments import local_bench
+
+    _, path = follow_weights
+    monkeypatch.setenv("CDC_LOCAL_FOLLOW_WEIGHTS", str(path))
+    rows = local_bench.tnct_table(("gen:random:16x16:0.1:seed=1",), (8,), range(2), ("local-follow", "local-gru"), {},
+                                  None, 16)
+    p = rows[0]["paired_follow_vs_gru"]
+    t = rows[0]["tnct"]
+    assert p["seeds"] == 2 and p["mean"] == pytest.approx(t["local-follow"]["mean"] - t["local-gru"]["mean"])
+    act = local_bench.act_times("local-follow", "gen:random:16x16:0.1:seed=1", None, batches=(4, 16), steps=30, warmup=5)
+    assert [r["agents_per_call"] for r in act] == [4, 16]
+    assert all(0 < r["act_ms_per_agent_step"] <= r["act_ms_per_agent_step_p90"] < 50 for r in act)
+    report = local_bench.format_report({"steps": 16, "seeds": 2, "tnct": rows, "act": act})
+    assert "local-follow against local-gru" in report and "| local-follow | gen:random:16x16:0.1:seed=1 | 4 |" in report
+
+
+def test_lockstep_service_reproduces_batch_with_shipped_local_follow(tmp_path, monkeypatch):
+    from services.runner.batch import run_batch
+    from services.runner.config import RunConfig
+    from services.runner.service import run_service
+
+    monkeypatch.delenv("CDC_LOCAL_FOLLOW_WEIGHTS", raising=False)
+    cfg = dict(agents=12, steps=20, seed=3, edge_processes=3, controller="local-follow")
+    b = run_batch(RunConfig(**cfg))
+    s = run_service(RunConfig(mode="service", lockstep=True, **cfg), run_dir=tmp_path / "svc")
+    assert s["tnct"] == b["tnct"] and s["events"] == b["events"] and s["steps"] == b["steps"] == 20
+    assert b["tnct"] > 0

@@ -258,7 +258,7 @@ def test_ac_two_iterations_are_deterministic_and_update_the_weights(tmp_path, ra
     assert json.loads(str(c["__info__"]))["meta"]["init"] is None
 
 
-@pytest.mark.parametrize("name", ["local-gru.npz", "local-gru-noil.npz"])
+@pytest.mark.parametrize("name", ["local-gru.npz", "local-gru-noil.npz", "local-follow.npz"])
 def test_shipped_checkpoints_are_small_and_load(name):
     p = WEIGHTS_DIR / name
     assert p.stat().st_size < 5 * 2**20

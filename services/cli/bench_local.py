@@ -15,6 +15,9 @@ def cmd_bench_local(args: argparse.Namespace) -> int:
     if not args.no_tnct:
         out["tnct"] = local_bench.tnct_table(maps, agents, range(args.seeds), controllers, variants, args.maps_dir,
                                              args.steps, args.verbose)
+    timed = [c for c in controllers if c in ("local-follow", "astar-follow")]
+    if timed and not args.no_inference:
+        out["act"] = [r for c in timed for r in local_bench.act_times(c, args.act_map, args.maps_dir)]
     if not args.no_inference:
         from edge_agent.local_gru import WEIGHTS_DIR
 
@@ -36,6 +39,8 @@ def add_bench_local(bsub) -> None:
     p.add_argument("--controllers", default=",".join(local_bench.CONTROLLERS))
     p.add_argument("--variants", default=None, help="NAME=PATH,... exported weights run as local-gru (ablations)")
     p.add_argument("--inference-weights", default=None, help="weights for the timing (default: the shipped local-gru)")
+    p.add_argument("--act-map", default="gen:random:32x32:0.2:seed=1",
+                   help="map of the edge act timing (local-follow, astar-follow: planner and network together)")
     p.add_argument("--no-tnct", action="store_true")
     p.add_argument("--no-inference", action="store_true")
     p.add_argument("--json", action="store_true")

@@ -53,6 +53,9 @@ def tnct_table(maps, agents, seeds, controllers, variants: dict, maps_dir, steps
                 row["paired_vs_local_astar"] = paired_diff(t["local-gru"]["per_seed"], t["local-astar"]["per_seed"])
             if "local-gru" in t and "astar-plain" in t:
                 row["ratio_vs_astar_plain"] = t["local-gru"]["mean"] / max(t["astar-plain"]["mean"], 1e-9)
+            if "local-follow" in t and "local-gru" in t:
+                row["ratio_follow_vs_gru"] = t["local-follow"]["mean"] / max(t["local-gru"]["mean"], 1e-9)
+                row["paired_follow_vs_gru"] = paired_diff(t["local-follow"]["per_seed"], t["local-gru"]["per_seed"])
             if "local-gru" in t and "local-gru-noil" in t:
                 row["paired_vs_noil"] = paired_diff(t["local-gru"]["per_seed"], t["local-gru-noil"]["per_seed"])
             rows.append(row)
@@ -98,6 +101,41 @@ def inference_times(weights: str, batches=(4, 256), repeats: int = 7, calls: int
                 res[name] = float(np.median(reps))
             out.append({"agents_per_call": b, "numpy_ms_per_agent_step": res["numpy"],
                         "torch_ms_per_agent_step": res["torch"]})
+    return out
+
+
+def act_times(controller: str, map_spec: str, maps_dir, batches=(4, 256), steps: int = 120, warmup: int = 20) -> list[dict]:
+    """The edge's whole ``act`` (planner and network together) per agent-step, one thread, thread
+    CPU time: a lifelong episode of each batch size on ``map_spec`` with the controller driving,
+    the median over the steps after ``warmup`` (new goals' fields included: they are the edge's
+    work too)."""
+    from threadpoolctl import threadpool_limits
+
+    from services.mapf.controller import select_actions
+    from services.mapf.env import EnvConfig, LifelongEnv
+    from services.mapf.fields import FieldCache
+    from services.mapf.heuristics import DistanceCache
+    from services.mapf.maps import resolve_map
+    from services.runner.controllers import CONTROLLERS as REG
+
+    grid = resolve_map(map_spec, maps_dir)
+    out = []
+    with threadpool_limits(1):
+        for b in batches:
+            env = LifelongEnv(grid, EnvConfig(agents=b, steps=steps, seed=0), None, DistanceCache(grid))
+            ctl = REG[controller].make_edge()
+            ctl.reset(grid, np.arange(b, dtype=np.int64), FieldCache(grid), 0)
+            rng = np.random.default_rng(0)
+            per_step = []
+            while not env.done:
+                obs = env.observe()
+                t0 = time.thread_time()
+                logits = ctl.act(obs)
+                per_step.append((time.thread_time() - t0) / b * 1e3)
+                env.step(select_actions(logits, obs.mask, bool(getattr(ctl, "sample", False)), rng.random(b)))
+            out.append({"controller": controller, "map": grid.name, "agents_per_call": b,
+                        "act_ms_per_agent_step": float(np.median(per_step[warmup:])),
+                        "act_ms_per_agent_step_p90": float(np.percentile(per_step[warmup:], 90))})
     return out
 
 
@@ -150,12 +188,28 @@ def format_report(out: dict) -> str:
         lines.append("| map | N | " + " | ".join(labels)
                      + " | gru / local-astar | paired gru − local-astar (won) | gru / astar-plain |")
         lines.append("|---" * (len(labels) + 5) + "|")
+        follow: list[str] = []
         for r in out["tnct"]:
             p = r.get("paired_vs_local_astar")
+            f = r.get("paired_follow_vs_gru")
+            if f:
+                follow.append(f"| {r['map']} | {r['agents']} | {r['ratio_follow_vs_gru']:.2f} | "
+                              f"{f['mean']:+.1f} ± {f['ci95']:.1f} ({f['won']}/{f['seeds']}) |")
             lines.append(f"| {r['map']} | {r['agents']} | " + " | ".join(_fmt(r["tnct"][k]) for k in labels) + " | "
                          + (f"{r['ratio_vs_local_astar']:.2f}" if "ratio_vs_local_astar" in r else "–") + " | "
                          + (f"{p['mean']:+.1f} ± {p['ci95']:.1f} ({p['won']}/{p['seeds']})" if p else "–") + " | "
                          + (f"{r['ratio_vs_astar_plain']:.2f}" if "ratio_vs_astar_plain" in r else "–") + " |")
+        if follow:
+            lines += ["\nlocal-follow against local-gru (paired per seed)", "| map | N | follow / gru | paired follow − gru (won) |",
+                      "|---|---|---|---|", *follow]
+    if "act" in out:
+        lines.append("\nEdge act (planner and network together; one thread, thread CPU, median over steps 20-119): "
+                     "ms per agent-step")
+        lines.append("| controller | map | agents per call | median | p90 |")
+        lines.append("|---|---|---|---|---|")
+        for r in out["act"]:
+            lines.append(f"| {r['controller']} | {r['map']} | {r['agents_per_call']} | {r['act_ms_per_agent_step']:.4f} "
+                         f"| {r['act_ms_per_agent_step_p90']:.4f} |")
     if "inference" in out:
         lines.append("\nEdge inference (warm, one thread, median of 7 x 200 calls): ms per agent-step")
         lines.append("| agents per call | NumPy (edge) | torch |")

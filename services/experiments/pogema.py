@@ -10,7 +10,7 @@ POGEMA's action encoding (identical to ours: stay, up, down, left, right). Nothi
 execution model (kernel, arbitration, radio) is involved, so the numbers sit beside the ones
 published for POGEMA's benchmark, under its rules:
 
-* ``local-astar``, ``local-gru``, ``astar-follow``: the on-board controller of every robot (observations from our
+* ``local-astar``, ``local-gru``, ``astar-follow``, ``local-follow``: the on-board controller of every robot (observations from our
   7×7 FOV, not POGEMA's 11×11 ``obs_radius``);
 * ``pibt``: our PIBT cloud controller with every agent connected and every plan delivered (the
   override applied to all agents), over ``local-astar`` edges.
@@ -49,7 +49,7 @@ SETS = {
     "mazes": {"agents": (8, 16, 24, 32, 48, 64), "steps": 128},
     "warehouse": {"agents": (32, 64, 96, 128, 160, 192), "steps": 256},
 }
-CONTROLLERS = ("local-astar", "local-gru", "astar-follow", "pibt")
+CONTROLLERS = ("local-astar", "local-gru", "astar-follow", "local-follow", "pibt")
 # Published means of avg_throughput (pogema-benchmark raw_data_LMAPF, 128 maps or seeds per cell;
 # ../shared/notes/learned_mapf.md): (set, N) -> (RHCR, Follower).
 PUBLISHED = {("random", 8): (0.63, 0.59), ("random", 32): (2.29, 1.80), ("random", 64): (3.82, 2.42),
