@@ -74,22 +74,15 @@ def test_plan_path_follows_the_planners_first_move_and_stays_in_the_fov():
         env.step(select_actions(np.zeros((40, 5), np.float32), obs.mask, True, rng.random(40)))
 
 
-def test_numpy_equals_torch_with_four_channels(follow_weights):
-    net, path = follow_weights
+def test_a_four_channel_checkpoint_refuses_a_three_channel_fov(follow_weights):
+    """NumPy ≡ torch with four channels is tests/test_local_gru.py's (parametrized by in_ch)."""
+    _, path = follow_weights
     g = GruNet(path)
     assert g.in_ch == 4
     rng = np.random.default_rng(0)
-    b = 37
-    fov = (rng.random((b, 4, 7, 7)) < 0.3).astype(np.float32)
-    gv, co = rng.standard_normal((b, 2)).astype(np.float32), rng.random((b, 2)).astype(np.float32)
-    h = rng.standard_normal((b, 128)).astype(np.float32)
-    logits, value, h1 = g.step(fov, gv, co, h)
-    with torch.no_grad():
-        tl, tv, th = net.step(*(torch.from_numpy(x) for x in (fov, gv, co, h)))
-    np.testing.assert_allclose(logits, tl.numpy(), atol=1e-5, rtol=0)
-    np.testing.assert_allclose(h1, th.numpy(), atol=1e-5, rtol=0)
+    fov = (rng.random((5, 3, 7, 7)) < 0.3).astype(np.float32)
     with pytest.raises(ValueError, match=r"expects \(n, 4, 7, 7\)"):
-        g.step(fov[:, :3], gv, co, h)
+        g.step(fov, np.zeros((5, 2), np.float32), np.zeros((5, 2), np.float32), g.zero_state(5))
 
 
 def test_a_three_channel_checkpoint_is_refused_by_local_follow(tmp_path):

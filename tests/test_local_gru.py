@@ -44,15 +44,16 @@ def test_budget_parameters_and_macs():
     assert macs == 355_760
 
 
-@pytest.mark.parametrize("recurrent", [True, False])
-def test_numpy_equals_torch_on_random_inputs(tmp_path, recurrent):
+@pytest.mark.parametrize("recurrent, in_ch", [(True, 3), (False, 3), (True, 4)])  # 4: local-follow's plan channel
+def test_numpy_equals_torch_on_random_inputs(tmp_path, recurrent, in_ch):
     torch.manual_seed(1)
-    net = LocalNet(NetConfig(recurrent=recurrent))
+    net = LocalNet(NetConfig(recurrent=recurrent, in_ch=in_ch))
     export_npz(net, str(tmp_path / "w.npz"))
     g = GruNet(tmp_path / "w.npz")
+    assert g.in_ch == in_ch
     rng = np.random.default_rng(0)
     b = 53
-    fov = rng.uniform(-1, 1, (b, 3, 7, 7)).astype(np.float32)
+    fov = rng.uniform(-1, 1, (b, in_ch, 7, 7)).astype(np.float32)
     gv, co = rng.standard_normal((b, 2)).astype(np.float32), rng.random((b, 2)).astype(np.float32)
     h = rng.standard_normal((b, 128)).astype(np.float32)
     logits, value, h1 = g.step(fov, gv, co, h)
