@@ -10,6 +10,17 @@ def bench_service(args) -> int:
     from services.experiments.service_bench import check_counts, soak
     from services.runner.config import RunConfig
 
+    if args.combine:  # soaks run one seed at a time, read together (services/experiments/soak_seeds.py)
+        from services.experiments.soak_seeds import combine_files
+
+        out = combine_files(args.combine)
+        if args.json:
+            print(json.dumps(out))
+        else:
+            for k, v in out.items():
+                print(f"{k:<30} {v}")
+        return 0
+
     check_counts(args.ref_rounds, args.floor_steps, args.compare_steps, args.batch_seeds)
     cfg = RunConfig(mode="service", map=args.map, agents=args.agents, steps=args.steps, seed=args.seed,
                     controller=args.controller, edge_processes=args.edge_processes, tpkt=args.tpkt,
@@ -54,5 +65,8 @@ def add_bench_service(bsub) -> None:
     p.add_argument("--batch-seeds", type=int, default=0,
                    help="also run batch mode over this many seeds (from --seed): its TNCT mean and 95 %% "
                         "interval, and whether the soak's TNCT lies inside (0: skip)")
+    p.add_argument("--combine", nargs="+", default=None, metavar="FILE",
+                   help="run nothing: read these soak rows (--json outputs, one per seed, the same settings) and "
+                        "put their TNCT over seeds beside batch mode's at the same seeds, paired")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=bench_service)

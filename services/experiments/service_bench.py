@@ -40,7 +40,7 @@ def _soak_row(cfg, s: dict, rss: dict[str, list[float]]) -> dict:
     lost_other = sum(s["bad_messages"].values()) + int(s["messages"]["unaccounted"] or 0)
     return {
         "map": s["map"], "agents": s["agents"], "edge_processes": cfg.edge_processes, "steps": s["steps"],
-        "tpkt_s": cfg.tpkt, "controller": cfg.controller,
+        "tpkt_s": cfg.tpkt, "controller": cfg.controller, "seed": int(cfg.seed),
         "steps_meeting_deadlines": on_time(s),
         "deadline_misses": s["deadline_misses"], "missing_intents": s["deadline_breakdown"]["missing_intents"],
         "clock_slips": s["deadline_breakdown"].get("clock_slips", 0), "messages": s["messages"],
