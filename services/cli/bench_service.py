@@ -13,13 +13,7 @@ def bench_service(args) -> int:
     if args.combine:  # soaks run one seed at a time, read together (services/experiments/soak_seeds.py)
         from services.experiments.soak_seeds import combine_files
 
-        out = combine_files(args.combine)
-        if args.json:
-            print(json.dumps(out))
-        else:
-            for k, v in out.items():
-                print(f"{k:<30} {v}")
-        return 0
+        return _print(combine_files(args.combine), args.json, 30)
 
     check_counts(args.ref_rounds, args.floor_steps, args.compare_steps, args.batch_seeds)
     cfg = RunConfig(mode="service", map=args.map, agents=args.agents, steps=args.steps, seed=args.seed,
@@ -28,11 +22,15 @@ def bench_service(args) -> int:
                     adaptive_dilation=args.adaptive_dilation).validate()
     row = soak(cfg, args.ref_rounds, args.floor_steps, args.floor_bus, args.compare_controller, args.compare_steps,
                batch_ul=args.batch_ul, batch_seeds=args.batch_seeds)
-    if args.json:
+    return _print(row, args.json, 26)
+
+
+def _print(row: dict, as_json: bool, width: int) -> int:
+    if as_json:
         print(json.dumps(row))
     else:
         for k, v in row.items():
-            print(f"{k:<26} {v}")
+            print(f"{k:<{width}} {v}")
     return 0
 
 
