@@ -30,14 +30,16 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import numpy as np
 
-    from edge_agent.controllers import EDGE_CONTROLLERS
+    from edge_agent.controllers import resolve
     from services.mapf.fields import FieldCache
     from services.mapf.maps import resolve_map
 
     t_imports = time.perf_counter() - T0
-    if args.controller not in EDGE_CONTROLLERS:
-        print(f"edge_start: error: --controller: unknown edge controller {args.controller!r} "
-              f"(known: {', '.join(EDGE_CONTROLLERS)})", file=sys.stderr)
+    try:  # the edge's own lookup: a shipped name or a plugin's module:Class
+        cls = resolve(args.controller)
+    except (ValueError, ImportError) as e:
+        msg = str(e).splitlines()[0].removeprefix("--local: ")
+        print(f"edge_start: error: --controller: {msg}", file=sys.stderr)
         return 2
     if args.agents < 1:
         print(f"edge_start: error: --agents: must be a positive integer, got {args.agents}", file=sys.stderr)
@@ -48,7 +50,7 @@ def main(argv=None) -> int:
         print(f"edge_start: error: --map: {str(e).splitlines()[0]}", file=sys.stderr)
         return 2
     t1 = time.perf_counter()
-    ctl = EDGE_CONTROLLERS[args.controller]()
+    ctl = cls()
     ctl.reset(grid, np.arange(min(args.agents, len(grid.free_cells))), FieldCache(grid), 0)
     t_reset = time.perf_counter() - t1
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
