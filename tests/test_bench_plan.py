@@ -90,7 +90,34 @@ def test_rerun_resumes_and_partial_report_names_missing(ran, capsys):
     assert part["verdicts"]["hybrid-plan >= local-gru in every cell"]["verdict"].startswith("undecided")
 
 
+def test_onboard_moves_only_the_hybrid_plan_variants_to_other_edges(ran, capsys):
+    """``--onboard local-astar`` in the same store: hybrid-plan's cells gain ``local``, local-gru's
+    episodes are the stored ones (nothing re-run), and the report pairs the new hybrid-plan on them."""
+    data, rep = ran
+    store = data / "store"
+    before = _stored_tnct(store)
+    assert main(TINY + ["--data-dir", str(store), "--json", "--only", "local-gru,hybrid-plan",
+                        "--onboard", "local-astar"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    tn = _stored_tnct(store)
+    new = {k: v for k, v in tn.items() if k not in before}
+    assert {k[:3] for k in new} == {("hybrid-plan", "local-astar", "binding")} and len(new) == 4
+    assert out["hybrid-plan on board"] == "local-astar"
+    local = [tn[("local-gru", None, None, 0.0, s)] for s in (0, 1)]
+    for row in out["grid"]:
+        hp = [tn[("hybrid-plan", "local-astar", "binding", row["rch"], s)] for s in (0, 1)]
+        assert row["hybrid-plan"]["per_seed"] == hp and row["local-gru"]["per_seed"] == local
+        assert row["vs_local-gru"] == paired_diff(hp, local)
+    # at r_ch 0 the plan over local-astar edges is local-astar, not local-gru: the report says so
+    rows = {r["rch"]: r for r in out["grid"]}
+    eq0 = out["verdicts"]["hybrid-plan >= local-gru in every cell"]["equal at r_ch 0"]
+    tied = rows[0.0]["vs_local-gru"]["tied"] == 2
+    assert eq0.startswith("1/1" if tied else "0/1")
+
+
 @pytest.mark.parametrize("flags, named", [
+    (["--onboard", "pibt"], "--onboard"),
+    (["--onboard", "no-such-controller"], "--onboard"),
     (["--maps", "no-such-map"], "--maps"),
     (["--only", "hybrid-plan-noresid"], "--only"),
     (["--agents", ""], "--agents"),

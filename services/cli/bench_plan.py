@@ -101,7 +101,7 @@ def cmd_bench_plan(args: argparse.Namespace) -> int:
     from services.experiments.sweeps import SweepRunner
 
     maps, agents, rch, seeds, only = _check(args)
-    js = jobs(maps, agents, rch, seeds, args.steps, only)
+    js = jobs(maps, agents, rch, seeds, args.steps, only, onboard=args.onboard)
     if not js:
         raise UsageError("--only / --rch: no episode in this grid (hybrid-plan-snr runs at r_ch 0.25, 0.5 only; "
                          "hybrid-plan-scatter at 0.5, 0.75, 1 only; "
@@ -110,14 +110,16 @@ def cmd_bench_plan(args: argparse.Namespace) -> int:
         for j in js:
             resolved(j["cell"])
     except ValueError as e:
-        raise UsageError(f"--only: {str(e).splitlines()[0]}") from None
+        line = str(e).splitlines()[0]
+        raise UsageError(f"--onboard: {line.removeprefix('local: ')}" if line.startswith("local:")
+                         else f"--only: {line}") from None
     runner = SweepRunner(Path(args.data_dir), args.maps_dir, "pool", None, args.workers)
     rc, results = run_plan(js, runner, _log if args.verbose else (lambda _: None), run=not args.no_run)
     missing = len(js) - sum(1 for j in js if json.dumps(j["cell"], sort_keys=True) in results)
     if missing:
         _log(f"cdc bench plan: {missing} of {len(js)} episodes have no result"
              f"{'' if args.no_run else f' (see the sweeps in {args.data_dir})'}; the report names them")
-    out = report(js, results, maps, agents, rch, seeds)
+    out = report(js, results, maps, agents, rch, seeds, onboard=args.onboard)
     text = tables(out)
     if args.out:
         dest = Path(args.out)
@@ -140,6 +142,9 @@ def add_bench_plan(bsub) -> None:
     p.add_argument("--steps", type=int, default=128)
     p.add_argument("--only", default=None, help="run and report only these variants (comma-separated)")
     p.add_argument("--workers", type=int, default=1, help="episodes at once")
+    p.add_argument("--onboard", default=None, metavar="NAME",
+                   help="the on-board controller under the hybrid-plan variants (default: its own, local-gru); "
+                        "the baselines are unchanged, so the same store reports both")
     p.add_argument("--data-dir", default="runs/bench-plan",
                    help="the sweep store: completed episodes are never run twice, whatever grid ran them")
     p.add_argument("--no-run", action="store_true", help="report the stored results only; run nothing")

@@ -60,6 +60,7 @@ VARIANTS = {
     "pibt-full-dl": {"controller": "pibt", "radio": {"dl_budget": "k_o"}},
 }
 BASELINES = ("pibt", "pibt+local-gru", "odrm-astar")  # the must-reach "hybrid-plan >= each" baselines
+HP_FAMILY = ("hybrid-plan", "hybrid-plan-snr", "hybrid-plan-scatter")  # the variants --onboard moves to other edges
 ODRM_LAST = ("odrm-astar",)  # run after every other variant (its budget is being changed on another branch)
 PREFIX = "bench-plan/"
 
@@ -74,13 +75,19 @@ def odrm_budget_fields() -> dict:
     return {f.name: f.default for f in dataclasses.fields(RunConfig) if f.name.startswith("odrm_")}
 
 
-def jobs(maps, agents, rchs, seeds, steps: int, only=None, odrm: dict | None = None) -> list[dict]:
+def jobs(maps, agents, rchs, seeds, steps: int, only=None, odrm: dict | None = None,
+         onboard: str | None = None) -> list[dict]:
     """The grid's episodes: ``{"variant", "cell"}`` (``cell``: RunConfig fields), odrm-astar's last.
-    ``odrm``: the odrm-astar cells' plan-budget fields (default :func:`odrm_budget_fields`)."""
+    ``odrm``: the odrm-astar cells' plan-budget fields (default :func:`odrm_budget_fields`).
+    ``onboard``: the on-board controller under the ``hybrid-plan`` variants (their cells gain
+    ``local``; None: hybrid-plan's own, ``local-gru``); the baselines and ``local-gru`` stay as they are,
+    so one store holds both and each report pairs on the same baseline episodes."""
     out = []
     for v, fields in VARIANTS.items():
         if only is not None and v not in only:
             continue
+        if onboard is not None and v in HP_FAMILY:
+            fields = {**fields, "local": onboard}
         for m in maps:
             for n in agents:
                 if v == "local-gru":
@@ -279,13 +286,14 @@ def _odrm_budget(js) -> dict | None:
     return {k: v for k, v in r.items() if k.startswith("odrm_") or (k == "tau_ms" and r.get("odrm_budget") == "wall")}
 
 
-def report(js: list[dict], results: dict, maps, agents, rchs, seeds) -> dict:
+def report(js: list[dict], results: dict, maps, agents, rchs, seeds, onboard: str | None = None) -> dict:
     """Per cell the means and the paired differences, the map × N lines over r_ch, the allocator
     pairs, hybrid-plan's cloud time at N = 256, r_ch = 1, the must-reach verdicts over the cells
     run and the cells of the requested grid that have no result."""
     t = _Table(js, results)
     seeds = list(seeds)
     out = {"steps": js[0]["cell"]["steps"] if js else None, "channel": "fbl", "seeds": seeds,
+           "hybrid-plan on board": onboard or "local-gru",
            "radio": {"cloud variants": BINDING, "pibt-full-dl": VARIANTS["pibt-full-dl"]["radio"]},
            "odrm": _odrm_budget(js),
            "grid": [], "lines": [], "allocator": [], "clustering": [], "timing": {}, "verdicts": {},
@@ -395,7 +403,9 @@ def tables(out: dict) -> str:
     L = [f"TNCT, {out.get('steps')} steps, FBL channel, stochastic kernel, seeds {out['seeds'][0]}–{out['seeds'][-1]} "
          f"({len(out['seeds'])}); mean ± 95 % t-interval; paired = hybrid-plan − other (mean ± 95 %, seeds hybrid-plan "
          "won). Every cloud variant under dl_budget binding (C_DL = min(K_o, round(0.25 N))); pibt-full-dl: pibt under "
-         f"dl_budget k_o (C_DL = K_o)." + (f" odrm-astar's plan budget (its RunConfig fields): {odrm}." if odrm else ""),
+         f"dl_budget k_o (C_DL = K_o)." + (f" odrm-astar's plan budget (its RunConfig fields): {odrm}." if odrm else "")
+         + (f" hybrid-plan's edges run {out['hybrid-plan on board']} (--onboard), not its own local-gru."
+            if out.get("hybrid-plan on board", "local-gru") != "local-gru" else ""),
          "",
          "| map | N | r_ch | hybrid-plan | local-gru | hp − local-gru | hp − pibt | hp − pibt+local-gru | hp − odrm-astar "
          "| hp − pibt-full-dl |",
