@@ -82,6 +82,11 @@ def jobs(maps, agents, rchs, seeds, steps: int, only=None, odrm: dict | None = N
     ``onboard``: the on-board controller under the ``hybrid-plan`` variants (their cells gain
     ``local``; None: hybrid-plan's own, ``local-gru``); the baselines and ``local-gru`` stay as they are,
     so one store holds both and each report pairs on the same baseline episodes."""
+    if onboard is not None:
+        from services.runner.controllers import CONTROLLERS
+
+        if onboard in CONTROLLERS and CONTROLLERS[onboard].edge is CONTROLLERS["hybrid-plan"].edge:
+            onboard = None  # hybrid-plan's own edges: its stored cells (local unset), not a second run of them
     out = []
     for v, fields in VARIANTS.items():
         if only is not None and v not in only:
